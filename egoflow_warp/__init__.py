@@ -1,0 +1,63 @@
+"""egoflow_warp: Warp-kernel differentiable trajectory costs and the EgoFlow method.
+
+Public names are re-exported lazily (PEP 562) so ``import egoflow_warp`` stays light: warp
+kernels compile, and optional dependencies (newton, coal, matplotlib) load, only when used.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from .geometry import (
+    geodesic_distance,
+    matrix_to_quaternion,
+    matrix_to_rot6d,
+    quaternion_slerp,
+    quaternion_to_matrix,
+    rot6d_to_matrix,
+)
+from .scene import Boxes
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it (imported on first access)
+_LAZY = {
+    "box_sdf": "costs",
+    "collision_cost": "costs",
+    "rotation_cost": "costs",
+    "velocity_cost": "costs",
+    "total_cost": "costs",
+    "total_cost_and_grad": "costs",
+    "GuidanceConfig": "guidance",
+    "guide_velocity": "guidance",
+    "Guidance": "guidance",
+}
+_SUBMODULES = {"costs", "reference", "guidance", "sampling", "metrics", "data", "bench", "viz", "kernels", "model", "cli", "demo_scene"}
+
+__all__ = [
+    "Boxes",
+    "rot6d_to_matrix",
+    "matrix_to_rot6d",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "quaternion_slerp",
+    "geodesic_distance",
+    *_LAZY,
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        module = importlib.import_module(f".{name}", __name__)
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module 'egoflow_warp' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY) | _SUBMODULES)

@@ -1,0 +1,27 @@
+"""Benchmarks: each compares a Warp path with its torch reference on the same inputs, in one run.
+
+``python -m egoflow_warp.bench <name> [options]`` or ``egoflow-warp bench <name>``; names are the
+sub-modules below, each with ``main(argv) -> int``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+BENCHMARKS = {
+    "costs": "total cost + gradient: Warp fused kernel vs torch autograd reference",
+    "guidance": "one guided sampling run (20 ODE x 50 inner steps): fused / tape / torch",
+    "scan": "selective scan forward and forward+backward: Warp vs sequential torch reference",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
+        print("usage: egoflow-warp bench <name> [options]\n\nbenchmarks:")
+        for name, help_ in BENCHMARKS.items():
+            print(f"  {name:<9} {help_}")
+        return 0 if (not argv or argv[0] in ("-h", "--help")) else 2
+    module = importlib.import_module(f"egoflow_warp.bench.{argv[0]}")
+    return int(module.main(argv[1:]) or 0)

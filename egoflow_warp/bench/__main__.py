@@ -1,0 +1,3 @@
+from egoflow_warp.bench import main
+
+raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""Input validation shared by every public function: one place for clear error messages.
+
+Every check raises ``ValueError`` naming the argument and what was expected. Nothing here
+coerces silently: a wrong dtype or device is an error, not a conversion.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+__all__ = [
+    "check_tensor",
+    "check_finite",
+    "check_same_device",
+    "check_positive",
+    "check_nonnegative",
+    "FLOAT_DTYPES",
+]
+
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def check_tensor(
+    name: str,
+    x: object,
+    shape: Sequence[int | str | None] | None = None,
+    *,
+    dtypes: Sequence[torch.dtype] | None = FLOAT_DTYPES,
+    min_dims: int | None = None,
+    finite: bool = True,
+) -> torch.Tensor:
+    """Check ``x`` is a tensor of the given trailing ``shape`` (ints, ``None`` = any), dtype, finite.
+
+    ``shape`` entries given as strings (``"B"``, ``"T"``) only appear in the message and match
+    any size; ``"..."`` as the first entry allows any number of leading dims.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if dtypes is not None and x.dtype not in dtypes:
+        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+        raise ValueError(f"{name}: expected dtype in ({names}), got {str(x.dtype).replace('torch.', '')}")
+    if shape is not None:
+        spec = list(shape)
+        leading = bool(spec) and spec[0] == "..."
+        if leading:
+            spec = spec[1:]
+        ok = x.dim() >= len(spec) if leading else x.dim() == len(spec)
+        if ok:
+            tail = x.shape[x.dim() - len(spec):]
+            ok = all(not isinstance(s, int) or s == t for s, t in zip(spec, tail))
+        if not ok:
+            want = "(" + ", ".join(str(s) for s in shape) + ")"
+            raise ValueError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
+    if min_dims is not None and x.dim() < min_dims:
+        raise ValueError(f"{name}: expected at least {min_dims} dims, got shape {tuple(x.shape)}")
+    if finite:
+        check_finite(name, x)
+    return x
+
+
+def check_finite(name: str, x: torch.Tensor) -> torch.Tensor:
+    """Raise if ``x`` holds NaN or Inf."""
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return x
+
+
+def check_same_device(**tensors: torch.Tensor | None) -> torch.device:
+    """All given tensors on one device; returns it. ``None`` entries are skipped."""
+    devices = {k: v.device for k, v in tensors.items() if v is not None}
+    if len(set(devices.values())) > 1:
+        listing = ", ".join(f"{k} on {d}" for k, d in devices.items())
+        raise ValueError(f"tensors must be on one device, got {listing}")
+    return next(iter(devices.values()))
+
+
+def check_positive(name: str, value: float) -> float:
+    """A finite scalar > 0."""
+    if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def check_nonnegative(name: str, value: float) -> float:
+    """A finite scalar >= 0."""
+    if not (isinstance(value, (int, float)) and value >= 0 and value < float("inf")):
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return float(value)

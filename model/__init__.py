@@ -1,0 +1,1 @@
+"""torch ``nn.Module``s of EgoFlow, importable as ``egoflow_warp.model``."""
