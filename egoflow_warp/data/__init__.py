@@ -34,7 +34,7 @@ _LAZY = {
     "synthesize": "synthetic",
 }
 _SUBMODULES = {"hot3d", "synthetic", "format", "dataset", "normalizer", "episode", "stats", "cli", "pointcloud",
-               "kitchen_layout", "planner", "tasks", "objects", "boxcheck", "trajectory", "visibility"}
+               "kitchen_layout", "kitchen_parts", "planner", "tasks", "objects", "boxcheck", "trajectory"}
 
 __all__ = [*_LAZY, "hot3d"]
 
