@@ -6,8 +6,6 @@ kernels compile, and optional dependencies (newton, coal, matplotlib) load, only
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
 
 from .geometry import (
     geodesic_distance,
@@ -17,6 +15,7 @@ from .geometry import (
     quaternion_to_matrix,
     rot6d_to_matrix,
 )
+from .lazy import lazy_exports
 from .scene import Boxes
 
 __version__ = "0.1.0"
@@ -32,6 +31,8 @@ _LAZY = {
     "GuidanceConfig": "guidance",
     "guide_velocity": "guidance",
     "Guidance": "guidance",
+    "integrate": "sampling",
+    "sample": "sampling",
 }
 _SUBMODULES = {"costs", "reference", "guidance", "sampling", "metrics", "data", "bench", "viz", "kernels", "model", "cli", "demo_scene"}
 
@@ -47,17 +48,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    if name in _SUBMODULES:
-        module = importlib.import_module(f".{name}", __name__)
-        globals()[name] = module
-        return module
-    raise AttributeError(f"module 'egoflow_warp' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY) | _SUBMODULES)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _LAZY, _SUBMODULES)

@@ -12,7 +12,7 @@ from typing import Iterator
 import torch
 import warp as wp
 
-__all__ = ["init_warp", "warp_device", "to_warp", "launch_stream", "warp_scalar_type"]
+__all__ = ["init_warp", "warp_device", "to_warp", "launch_stream", "warp_scalar_type", "selective_scan"]
 
 _initialised = False
 
@@ -21,7 +21,7 @@ def init_warp() -> None:
     """``wp.init()`` once, quietly (Warp must be initialised before ``wp.from_torch``)."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = True
+        wp.config.log_level = wp.LOG_WARNING  # no start-up banner (wp.config.quiet is gone in 1.19)
         wp.init()
         _initialised = True
 
@@ -60,7 +60,186 @@ def to_warp(t: torch.Tensor, dtype=None, *, requires_grad: bool = False) -> wp.a
 def launch_stream(t: torch.Tensor) -> Iterator[None]:
     """Run Warp launches on the torch current stream of ``t``'s device (no-op on CPU)."""
     if t.device.type == "cuda":
+        init_warp()
         with wp.ScopedStream(wp.stream_from_torch(t.device)):
             yield
     else:
         yield
+
+
+# ---------------------------------------------------------------------------------------------
+# Selective scan (Mamba): torch.autograd.Function around the Warp kernels of .scan
+
+
+def _scan_check(name: str, x: object, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A tensor of exactly ``shape``, ``dtype`` and ``device``, else ValueError naming ``name``."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.is_complex():
+        raise ValueError(f"{name}: complex tensors are not supported (real A only), got {x.dtype}")
+    if x.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype} (the dtype of u), got {x.dtype}")
+    if x.device != device:
+        raise ValueError(f"{name}: expected device {device} (the device of u), got {x.device}")
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {tuple(x.shape)}")
+    return x
+
+
+def _scan_validate(u, delta, A, B, C, D, z, delta_bias, check_finite: bool) -> None:
+    if not isinstance(u, torch.Tensor):
+        raise ValueError(f"u: expected a torch.Tensor, got {type(u).__name__}")
+    if u.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"u: expected dtype float32 or float64, got {u.dtype}")
+    if u.dim() != 3 or min(u.shape) < 1:
+        raise ValueError(f"u: expected shape (batch, dim, L) with every size >= 1, got {tuple(u.shape)}")
+    if u.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"u: unsupported device {u.device}: Warp runs on cpu and cuda")
+    batch, dim, length = u.shape
+    _scan_check("delta", delta, (batch, dim, length), u.dtype, u.device)
+    if not isinstance(A, torch.Tensor) or A.dim() != 2 or A.shape[0] != dim or A.shape[1] < 1:
+        got = tuple(A.shape) if isinstance(A, torch.Tensor) else type(A).__name__
+        raise ValueError(f"A: expected shape (dim={dim}, N) with N >= 1, got {got}")
+    n_state = A.shape[1]
+    _scan_check("A", A, (dim, n_state), u.dtype, u.device)
+    _scan_check("B", B, (batch, n_state, length), u.dtype, u.device)
+    _scan_check("C", C, (batch, n_state, length), u.dtype, u.device)
+    optional = {"D": (D, (dim,)), "z": (z, (batch, dim, length)), "delta_bias": (delta_bias, (dim,))}
+    for name, (x, shape) in optional.items():
+        if x is not None:
+            _scan_check(name, x, shape, u.dtype, u.device)
+    if check_finite:
+        named = {"u": u, "delta": delta, "A": A, "B": B, "C": C, "D": D, "z": z, "delta_bias": delta_bias}
+        named = {k: v for k, v in named.items() if v is not None}
+        ok = torch.stack([torch.isfinite(v).all() for v in named.values()])
+        if not bool(ok.all()):  # one host sync for all inputs
+            bad = [k for k, flag in zip(named, ok.tolist()) if not flag]
+            raise ValueError(f"{', '.join(bad)}: contains NaN or Inf")
+
+
+def _opt_warp(t: torch.Tensor | None) -> wp.array | None:
+    return None if t is None else to_warp(t)
+
+
+def _time_major(t: torch.Tensor | None) -> torch.Tensor | None:
+    """(batch, dim, L) -> contiguous (batch, L, dim), the kernels' layout (free when it already is)."""
+    return None if t is None else t.transpose(1, 2).contiguous()
+
+
+class _SelectiveScanFunction(torch.autograd.Function):
+    """Forward and backward are Warp kernels; tensors cross zero-copy on torch's current stream.
+
+    The kernels work on time-major ``(batch, L, dim)`` sequences; (batch, dim, L) inputs are
+    transposed once (a no-op copy-free view when their memory is already time-major, as in
+    :class:`egoflow_warp.model.Mamba`), and outputs are returned as (batch, dim, L) views of
+    time-major memory.
+    """
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, chunk_size):
+        from .scan import selective_scan_forward
+
+        u, delta, z = _time_major(u), _time_major(delta), _time_major(z)  # (B, L, D)
+        A, B, C = A.contiguous(), B.contiguous(), C.contiguous()
+        D, delta_bias = (None if t is None else t.contiguous() for t in (D, delta_bias))
+        batch, length, dim = u.shape
+        y = torch.empty_like(u)
+        dt = torch.empty_like(u)
+        y_pre = torch.empty_like(u) if z is not None else None
+        last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
+        with launch_stream(u):
+            selective_scan_forward(
+                to_warp(u), to_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),
+                D=_opt_warp(D), z=_opt_warp(z), delta_bias=_opt_warp(delta_bias), delta_softplus=delta_softplus,
+                dt=to_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), chunk_len=chunk_size,
+            )
+        ctx.save_for_backward(u, delta, dt, A, B, C, D, z, y_pre, delta_bias)
+        ctx.delta_softplus = bool(delta_softplus)
+        y = y.transpose(1, 2)  # (B, D, L) view
+        return (y, last) if return_last_state else y
+
+    @staticmethod
+    def backward(ctx, dy, dlast=None):
+        from .scan import selective_scan_backward
+
+        u, delta, dt, A, B, C, D, z, y_pre, delta_bias = ctx.saved_tensors  # sequences time-major
+        dy = _time_major(dy)
+        du, ddelta = torch.empty_like(u), torch.empty_like(u)
+        dA = torch.empty_like(A)
+        dB, dC = torch.empty_like(B), torch.empty_like(C)
+        dD = torch.empty_like(D) if D is not None else None
+        dz = torch.empty_like(z) if z is not None else None
+        dbias = torch.empty_like(delta_bias) if delta_bias is not None else None
+        with launch_stream(u):
+            selective_scan_backward(
+                to_warp(dy), to_warp(u), to_warp(delta), to_warp(dt), to_warp(A), to_warp(B), to_warp(C),
+                to_warp(du), to_warp(ddelta), to_warp(dA), to_warp(dB), to_warp(dC),
+                D=_opt_warp(D), dD=_opt_warp(dD), z=_opt_warp(z), y_pre=_opt_warp(y_pre), dz=_opt_warp(dz),
+                delta_bias=_opt_warp(delta_bias), ddelta_bias=_opt_warp(dbias), delta_softplus=ctx.delta_softplus,
+                dlast_state=None if dlast is None else to_warp(dlast.contiguous()),
+            )
+        dz = None if dz is None else dz.transpose(1, 2)
+        return du.transpose(1, 2), ddelta.transpose(1, 2), dA, dB, dC, dD, dz, dbias, None, None, None
+
+
+def selective_scan(
+    u: torch.Tensor,
+    delta: torch.Tensor,
+    A: torch.Tensor,
+    B: torch.Tensor,
+    C: torch.Tensor,
+    D: torch.Tensor | None = None,
+    z: torch.Tensor | None = None,
+    delta_bias: torch.Tensor | None = None,
+    delta_softplus: bool = False,
+    return_last_state: bool = False,
+    *,
+    chunk_size: int | None = None,
+    check_finite: bool = True,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Selective scan (Mamba's S6) as Warp kernels, differentiable through torch autograd.
+
+    Semantics of mamba-ssm's ``selective_scan_fn`` for real ``A`` and input-dependent ``B, C``
+    of shape ``(batch, N, L)``::
+
+        dt[b,d,t]  = delta[b,d,t] (+ delta_bias[d]);  dt = softplus(dt) if delta_softplus
+        h[b,d,n,t] = exp(dt[b,d,t] * A[d,n]) * h[b,d,n,t-1] + dt[b,d,t] * B[b,n,t] * u[b,d,t]
+                     (zero-order-hold decay, Euler input; h[..., -1] = 0)
+        y[b,d,t]   = sum_n C[b,n,t] * h[b,d,n,t]  (+ D[d] * u[b,d,t])
+        y          = y * silu(z)   if z is given   (silu(z) = z * sigmoid(z))
+
+    Args:
+        u: ``(batch, dim, L)`` input sequence.
+        delta: ``(batch, dim, L)`` step sizes before bias/softplus (the scan expects the
+            effective ``dt >= 0``; Mamba parameterises ``A < 0`` so ``exp(dt A) <= 1``).
+        A: ``(dim, N)`` real state matrix (diagonal per channel); complex A is not supported.
+        B, C: ``(batch, N, L)`` input and output projections (shared over ``dim``).
+        D: optional ``(dim,)`` skip connection.
+        z: optional ``(batch, dim, L)`` gate.
+        delta_bias: optional ``(dim,)`` added to ``delta`` before the softplus.
+        delta_softplus: apply ``softplus`` (threshold 20, like torch) to ``delta + delta_bias``.
+        return_last_state: also return the final state ``h[..., L-1]`` of shape ``(batch, dim, N)``.
+            Unlike mamba-ssm, gradients flowing into ``last_state`` are propagated too.
+        chunk_size: time-chunk length of the forward (keyword-only); ``>= L`` forces one pass per
+            lane group, smaller forces the chunked scan; default chooses by shape and device
+            (see :func:`egoflow_warp.kernels.scan.choose_chunk_len`).
+        check_finite: reject NaN/Inf inputs (one host sync); pass False inside tight loops.
+
+    Returns:
+        ``y`` of shape ``(batch, dim, L)`` (a view of time-major memory: ``y.transpose(1, 2)`` is
+        contiguous), or ``(y, last_state)``.
+
+    All tensors share ``u``'s dtype (float32 or float64) and device (CPU or CUDA); anything else
+    raises ``ValueError`` naming the argument (nothing is converted).  Gradients flow to every
+    tensor input (u, delta, A, B, C, D, z, delta_bias), computed by hand-written Warp adjoint
+    kernels that recompute the states from checkpoints every 16 steps instead of storing them.
+    Numerically stable for long sequences and very negative ``dt * A``: no step divides by a
+    product of decays.
+    """
+    _scan_validate(u, delta, A, B, C, D, z, delta_bias, check_finite)
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size!r}")
+    init_warp()
+    return _SelectiveScanFunction.apply(
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), bool(return_last_state), chunk_size
+    )

@@ -1,0 +1,190 @@
+"""Benchmark: gradient guidance of one full sampling run, fused vs tape vs torch, side by side.
+
+One run = ``--ode-steps`` (20) Euler steps of a flow sampler, each refining the velocity with
+``--steps`` (50) guidance steps: 1000 cost-gradient evaluations per trajectory, ``T = 80`` frames
+of which 24 are history, ``M = 50`` boxes per sample (per-sample scenes), in a normalised space
+(positions std 0.5 m). The velocity field is the exact flow to a fixed target trajectory
+(``v = (x - x0) / t``), so all the time measured is guidance. Reported per backend and batch size:
+milliseconds per batch and per trajectory, the speed-up over the torch-autograd reference, and
+the ratio to the paper's guidance overhead, 0.226 s per trajectory (0.480 s with 50 guidance
+steps minus 0.254 s without; EgoFlow, CVPR 2026), and two agreement checks with the torch
+reference: after one guidance step (``step_...``: rounding-level) and at the end of the whole run
+(``final_...``): 1000 fixed-size steps on the paper's non-smooth cost amplify float32 rounding
+differences (the run is chaotic, see ``GuidanceConfig.vel_eps``), so the final difference is
+large for every pair of implementations; on CPU fused and tape are bitwise equal.
+
+    python -m egoflow_warp.bench guidance                   # CPU: B in {1, 16, 64}
+    python -m egoflow_warp.bench guidance --device cuda     # GPU: B in {1, 16, 256, 1024}
+    python -m egoflow_warp.bench guidance --quick           # seconds-long smoke run (tests)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+
+from ..geometry import matrix_to_rot6d, quaternion_slerp, quaternion_to_matrix, rotation_z, axis_angle_to_matrix
+from ..guidance import Guidance, GuidanceConfig
+from ..scene import Boxes
+from .common import format_table, machine_info, save_results, time_call
+
+__all__ = ["main", "make_problem", "PAPER_OVERHEAD_S"]
+
+#: EgoFlow's reported guidance overhead per trajectory (seconds): 0.480 s - 0.254 s.
+PAPER_OVERHEAD_S = 0.226
+
+
+class _AffineNormalizer:
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.mean, self.std = mean, std
+
+
+def make_problem(B: int, *, T: int = 80, H: int = 24, M: int = 50, seed: int = 0, dtype=torch.float32, device="cpu"):
+    """A random batch: per-sample boxes ``(B, M)`` in a 4 x 4 x 2 m room, target trajectories
+    (curved, 1-2 m long, slerped rotations) ``(B, T, 9)`` metric, and a normaliser."""
+    g = torch.Generator().manual_seed(seed)
+    u = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)
+    center = torch.cat([u(B, M, 2) * 4 - 2, u(B, M, 1) * 2], -1)
+    size = 0.1 + 0.5 * u(B, M, 3)
+    axis = torch.randn(B, M, 3, generator=g, dtype=torch.float64) * 0.3
+    rot = rotation_z(u(B, M) * 2 * math.pi, dtype=torch.float64) @ axis_angle_to_matrix(axis)
+    boxes = Boxes(center, size, rot)
+    s = torch.linspace(0, 1, T, dtype=torch.float64)[None, :, None]
+    p0, p1 = torch.cat([u(B, 1, 2) * 2 - 1, 0.8 + 0.4 * u(B, 1, 1)], -1), torch.cat([u(B, 1, 2) * 2 - 1, 0.8 + 0.4 * u(B, 1, 1)], -1)
+    bend = (u(B, 1, 3) - 0.5) * torch.tensor([1.0, 1.0, 0.4], dtype=torch.float64)
+    pos = p0 + s * (p1 - p0) + 4 * s * (1 - s) * bend
+    q0, q1 = torch.randn(B, 1, 4, generator=g, dtype=torch.float64), torch.randn(B, 1, 4, generator=g, dtype=torch.float64)
+    q = quaternion_slerp(q0.expand(B, T, 4), q1.expand(B, T, 4), s[..., 0].expand(B, T))
+    traj = torch.cat([pos, matrix_to_rot6d(quaternion_to_matrix(q))], -1)
+    mean = torch.tensor([0.0, 0.0, 1.0] + [0.0] * 6, dtype=torch.float64)
+    std = torch.tensor([0.5, 0.5, 0.3] + [0.5] * 6, dtype=torch.float64)
+    cast = lambda t: t.to(dtype=dtype, device=device)
+    return boxes.to(device=device, dtype=dtype), cast(traj), _AffineNormalizer(cast(mean), cast(std))
+
+
+def _guidance(backend: str, boxes, history, normalizer, like: torch.Tensor, *, steps: int, block_dim: int | None) -> Guidance:
+    """A :class:`Guidance`; for ``block_dim``, its fused runner built with that many threads per
+    trajectory (a tuning knob of the CUDA kernel, not part of the public config)."""
+    guidance = Guidance(boxes, GuidanceConfig(steps=steps, backend=backend), history=history, normalizer=normalizer)
+    if block_dim is not None:
+        from ..guidance_backends import FusedRunner
+
+        base = guidance._runner(like)
+        key = next(iter(guidance._runners))
+        guidance._runners[key] = FusedRunner(guidance.config, block_dim=block_dim, B=base.B, N=base.N, history=base.history,
+                                             mean=base.mean, std=base.std, boxes=base.boxes, object_points=None)
+    return guidance
+
+
+def _run_factory(backend: str, boxes, traj, normalizer, *, H: int, ode_steps: int, steps: int, seed: int,
+                 block_dim: int | None = None):
+    """A closure running one guided sampling run (fresh noise each call, same seed)."""
+    x0 = (traj - normalizer.mean) / normalizer.std  # (B, T, 9) normalised target
+    history, target = x0[:, :H], x0[:, H:]
+    guidance = _guidance(backend, boxes, history, normalizer, target, steps=steps, block_dim=block_dim)
+    gen = torch.Generator(device=traj.device).manual_seed(seed)
+    dt = 1.0 / ode_steps
+
+    def run() -> torch.Tensor:
+        gen.manual_seed(seed)
+        x = torch.randn(target.shape, generator=gen, dtype=traj.dtype, device=traj.device)
+        for i in range(ode_steps):
+            t = 1.0 - i * dt
+            v = (x - target) / t
+            v = guidance.refine_velocity(x, v, dt, t=t)
+            x = x - dt * v
+        return x
+
+    return run
+
+
+def _first_step(problem, backend: str, H: int, block_dim: int | None = None) -> torch.Tensor:
+    """The velocity after ONE guidance step at the first ODE state (t = 1, noise): a clean
+    correctness check of a backend on the benchmark's own inputs."""
+    boxes, traj, norm = problem
+    x0 = (traj - norm.mean) / norm.std
+    gen = torch.Generator(device=traj.device).manual_seed(1)
+    x = torch.randn(x0[:, H:].shape, generator=gen, dtype=traj.dtype, device=traj.device)
+    g = _guidance(backend, boxes, x0[:, :H], norm, x, steps=1, block_dim=block_dim)
+    return g.refine_velocity(x, x - x0[:, H:], 0.05, t=1.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="egoflow-warp bench guidance", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--batch", default=None, help="comma-separated batch sizes (default: cpu 1,16,64; cuda 1,16,256,1024)")
+    ap.add_argument("--backends", default="fused,tape,torch")
+    ap.add_argument("--ode-steps", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--frames", type=int, default=80)
+    ap.add_argument("--history", type=int, default=24)
+    ap.add_argument("--boxes", type=int, default=50)
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs per Warp backend (median, after one warm-up run); torch runs once")
+    ap.add_argument("--block-dims", default="", help="CUDA only: also time the fused kernel with these threads per trajectory (e.g. 32,64,128)")
+    ap.add_argument("--quick", action="store_true", help="tiny problem, one repeat: a smoke run for the tests")
+    ap.add_argument("--out", default="outputs/bench_guidance.json")
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    if args.quick:
+        args.ode_steps, args.steps, args.frames, args.history, args.boxes, args.repeat = 20, 2, 20, 6, 8, 1
+        batches = [1, 4]
+    elif args.batch:
+        batches = [int(b) for b in args.batch.split(",")]
+    else:
+        batches = [1, 16, 256, 1024] if device.type == "cuda" else [1, 16, 64]
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    variants = [(b, None) for b in backends]
+    if device.type == "cuda" and args.block_dims:
+        variants += [("fused", int(bd)) for bd in args.block_dims.split(",")]
+    evals = args.ode_steps * args.steps
+    print(f"guidance benchmark on {device}: {args.ode_steps} ODE x {args.steps} inner steps = {evals} cost-gradient "
+          f"evaluations per trajectory, T={args.frames} (H={args.history}), M={args.boxes} boxes per sample")
+    rows = []
+    for B in batches:
+        boxes, traj, norm = make_problem(B, T=args.frames, H=args.history, M=args.boxes, device=device)
+        problem = (boxes, traj, norm)
+        ref_ms = None
+        results = {}
+        for backend, bd in variants:
+            run = _run_factory(backend, boxes, traj, norm, H=args.history, ode_steps=args.ode_steps, steps=args.steps, seed=1,
+                               block_dim=bd)
+            t0 = time.perf_counter()
+            last = {}
+            timed = lambda: last.__setitem__("x", run())
+            if backend == "torch":  # nothing to compile or capture; one run (it takes seconds)
+                sec = time_call(timed, device, warmup=0, repeat=1)
+            else:
+                sec = time_call(timed, device, warmup=1, repeat=args.repeat)
+            results[(backend, bd)] = last["x"]
+            name = backend if bd is None else f"fused[block={bd}]"
+            row = {"B": B, "backend": name, "ms_per_batch": sec * 1e3, "ms_per_traj": sec * 1e3 / B,
+                   "evals_per_traj": evals, "x_faster_than_paper": PAPER_OVERHEAD_S / (sec / B)}
+            if backend == "torch" and bd is None:
+                ref_ms = sec * 1e3
+            rows.append(row)
+            print(f"  B={B:<5} {name:<16} {sec * 1e3:10.2f} ms/batch  ({time.perf_counter() - t0:.1f} s wall incl. warm-up)", flush=True)
+        if ref_ms is not None:
+            ref_x = results[("torch", None)]
+            ref_step = _first_step(problem, "torch", args.history)
+            for row in rows:
+                if row["B"] == B:
+                    row["speedup_vs_torch"] = ref_ms / row["ms_per_batch"]
+            for (backend, bd), x in results.items():
+                final = float((x - ref_x).abs().max())
+                step = float((_first_step(problem, backend, args.history, bd) - ref_step).abs().max())
+                for row in rows:
+                    if row["B"] == B and row["backend"] == (backend if bd is None else f"fused[block={bd}]"):
+                        row["step_max_abs_diff_vs_torch"] = step
+                        row["final_max_abs_diff_vs_torch"] = final
+    cols = ["B", "backend", "ms_per_batch", "ms_per_traj", "speedup_vs_torch", "x_faster_than_paper",
+            "step_max_abs_diff_vs_torch", "final_max_abs_diff_vs_torch"]
+    print()
+    print(format_table(rows, cols))
+    info = machine_info(device)
+    print(f"\nmachine: {info}")
+    save_results(args.out, "guidance", device, rows)
+    print(f"wrote {args.out}")
+    return 0

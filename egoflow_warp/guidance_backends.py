@@ -1,0 +1,298 @@
+"""The three implementations behind :class:`egoflow_warp.guidance.Guidance` (see its module doc).
+
+Each runner is built once per (shape, dtype, device) with the validated scene, history and
+normaliser, and exposes ``run(x_t, v, coef, lrs) -> (v_new (B, N, 9), costs (B, K+1))`` and
+``cost_and_grad(x) -> (J (B,), dJ/dx (B, N, 9))``. Inputs are never modified.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .guidance import GuidanceConfig
+from .scene import Boxes
+
+__all__ = ["FusedRunner", "TapeRunner", "TorchRunner", "default_block_dim", "CULL_LOOKAHEAD"]
+
+#: How far beyond the margin (metres) a full collision evaluation of the fused kernel looks:
+#: a frame is then skipped until it has moved ``CULL_LOOKAHEAD`` (see ``fused_guidance_kernel``).
+CULL_LOOKAHEAD = 0.1
+
+
+def default_block_dim(N: int, device: torch.device) -> int:
+    """Threads per trajectory of the fused kernel: 1 on CPU (a tiled CPU launch runs one thread per
+    block), on CUDA the predicted frames rounded up to a warp, at most 128 (frames are strided)."""
+    if device.type != "cuda":
+        return 1
+    return int(min(128, max(32, 32 * ((N + 31) // 32))))
+
+
+class _RunnerBase:
+    def __init__(self, config: GuidanceConfig, *, B: int, N: int, history: torch.Tensor, mean: torch.Tensor,
+                 std: torch.Tensor, boxes: Boxes, object_points: torch.Tensor | None) -> None:
+        self.config = config
+        self.B, self.N, self.H = B, N, history.shape[1]
+        self.history, self.mean, self.std = history, mean, std
+        self.boxes, self.object_points = boxes, object_points
+        w_coll, w_rot, w_vel = config.weights
+        self.cost_options = dict(margin=config.margin, w_coll=w_coll, w_rot=w_rot, w_vel=w_vel, dt=config.traj_dt,
+                                 start=self.H, junction=config.junction, vel_eps=config.vel_eps)
+
+    def _metric(self, x: torch.Tensor) -> torch.Tensor:
+        """``[history, x] * std + mean`` ``(B, H+N, 9)``."""
+        return torch.cat([self.history.expand(x.shape[0], -1, -1), x], dim=1) * self.std + self.mean
+
+    def cost_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        from .costs import total_cost_and_grad
+
+        cost, g = total_cost_and_grad(self._metric(x), self.boxes, object_points=self.object_points, **self.cost_options)
+        return cost, g[:, self.H:] * self.std
+
+
+class TorchRunner(_RunnerBase):
+    """The reference: :func:`egoflow_warp.reference.guidance.refine_velocity` (torch autograd)."""
+
+    def run(self, x_t: torch.Tensor, v: torch.Tensor, coef: float, lrs: Sequence[float]):
+        from .reference.guidance import refine_velocity
+
+        o = self.cost_options
+        return refine_velocity(
+            x_t, v, coef, self.boxes, lrs, history=self.history, mean=self.mean, std=self.std,
+            margin=o["margin"], w_coll=o["w_coll"], w_rot=o["w_rot"], w_vel=o["w_vel"], traj_dt=o["dt"],
+            vel_eps=o["vel_eps"], junction=o["junction"], grad_clip=self.config.grad_clip,
+            object_points=self.object_points,
+        )
+
+    def cost_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        from .reference.costs import total_cost_and_grad
+
+        cost, g = total_cost_and_grad(self._metric(x), self.boxes, object_points=self.object_points, **self.cost_options)
+        return cost, g[:, self.H:] * self.std
+
+
+def _warp_boxes(boxes: Boxes):
+    """``(Bb, M)`` warp arrays ``(centers vec3, rotations mat33, sizes vec3, valid bool)``; a shared
+    set becomes ``Bb = 1``; an empty set one invalid padding box (kernels need ``M >= 1``)."""
+    from .kernels.torch_bridge import to_warp
+    import warp as wp
+
+    if boxes.center.dim() == 2:
+        boxes = Boxes(boxes.center[None], boxes.size[None], boxes.rotation[None], boxes.valid[None], validate=False)
+    if boxes.num_boxes == 0:
+        boxes = Boxes.padding((boxes.center.shape[0], 1), dtype=boxes.dtype, device=boxes.device)
+    f64 = boxes.dtype == torch.float64
+    vec3, mat33 = (wp.vec3d, wp.mat33d) if f64 else (wp.vec3f, wp.mat33f)
+    tensors = (boxes.center.contiguous(), boxes.rotation.contiguous(), boxes.size.contiguous(), boxes.valid.contiguous())
+    arrays = (to_warp(tensors[0], vec3), to_warp(tensors[1], mat33), to_warp(tensors[2], vec3), to_warp(tensors[3]))
+    return tensors, arrays  # keep the tensors alive with the zero-copy arrays
+
+
+class FusedRunner(_RunnerBase):
+    """One launch of :func:`egoflow_warp.kernels.guidance.fused_guidance_kernel` per call."""
+
+    def __init__(self, config: GuidanceConfig, *, block_dim: int | None = None, **kw) -> None:
+        super().__init__(config, **kw)
+        if self.object_points is not None:
+            raise ValueError("object_points: not supported by the fused backend")
+        import warp as wp
+
+        from .kernels.torch_bridge import to_warp, warp_scalar_type
+
+        dev = self.history.device
+        self.block = default_block_dim(self.N, dev) if block_dim is None else int(block_dim)
+        if dev.type != "cuda":
+            self.block = 1
+        self.scalar = warp_scalar_type(self.history.dtype)
+        self._box_tensors, self.box_arrays = _warp_boxes(self.boxes)
+        T = self.H + self.N
+        z = lambda *shape: torch.zeros(*shape, dtype=self.history.dtype, device=dev)
+        self._scratch = (z(self.B, T, 9), z(self.B, self.N, 9), z(self.B, self.N, 3), z(self.B, self.N), z(self.B, self.block, 2))
+        self.scratch_arrays = [to_warp(t) for t in self._scratch]
+        self._static = [self.history.contiguous(), self.mean.contiguous(), self.std.contiguous()]
+        self.static_arrays = [to_warp(t) for t in self._static]
+        # persistent input/output buffers: one recorded launch (wp.Launch) per step count K, replayed
+        # with a new coefficient each call (a plain wp.launch of a generic kernel costs ~0.25 ms of
+        # Python argument inference per call)
+        self._x = z(self.B, self.N, 9)
+        self._v = z(self.B, self.N, 9)
+        self._io = {}
+        self._wp = wp
+
+    def _launch(self, K: int):
+        from .kernels import guidance as kg
+        from .kernels.torch_bridge import to_warp, warp_device
+
+        entry = self._io.get(K)
+        if entry is None:
+            wp, S, c = self._wp, self.scalar, self.config
+            w_coll, w_rot, w_vel = c.weights
+            costs = torch.zeros(self.B, K + 1, dtype=self._x.dtype, device=self._x.device)
+            lrs = torch.zeros(max(K, 1), dtype=self._x.dtype, device=self._x.device)
+            inputs = [to_warp(self._x), to_warp(self._v), *self.static_arrays, *self.box_arrays,
+                      to_warp(lrs)[:K] if K else to_warp(lrs)[:0],
+                      S(0.0), S(c.margin), S(w_coll), S(w_rot), S(w_vel), S(1.0 / c.traj_dt), S(c.vel_eps),
+                      S(c.grad_clip or 0.0), S(c.margin + CULL_LOOKAHEAD), self._k_vel(), self.block,
+                      *self.scratch_arrays, to_warp(costs)]
+            cmd = wp.launch_tiled(kg.fused_guidance_kernel, dim=[self.B], inputs=inputs, block_dim=self.block,
+                                  device=warp_device(self._x), record_cmd=True)
+            entry = self._io[K] = dict(cmd=cmd, costs=costs, lrs=lrs, inputs=inputs, key=None)
+        return entry
+
+    def run(self, x_t: torch.Tensor, v: torch.Tensor, coef: float, lrs: Sequence[float]):
+        from .kernels.torch_bridge import launch_stream
+
+        entry = self._launch(len(lrs))
+        key = tuple(float(x) for x in lrs)
+        if key != entry["key"] and key:
+            entry["lrs"][: len(key)].copy_(torch.tensor(key, dtype=entry["lrs"].dtype))
+            entry["key"] = key
+        self._x.copy_(x_t.detach())
+        self._v.copy_(v.detach())
+        entry["cmd"].set_param_by_name("coef", self.scalar(coef))
+        with launch_stream(x_t):
+            entry["cmd"].launch()
+        return self._v.clone(), entry["costs"].clone()
+
+    def _k_vel(self) -> int:
+        return max(self.H - 2, 0) if self.config.junction else self.H
+
+
+class TapeRunner(_RunnerBase):
+    """Per inner step: ``wp.Tape`` over the composition kernel and
+    :func:`egoflow_warp.kernels.costs.trajectory_cost`, ``tape.backward``, the update kernel.
+
+    All buffers are allocated here, once; a call copies ``x_t`` and ``v`` in and runs the K steps
+    (on CUDA: replays a CUDA graph of all K steps, captured on first use for a given step count;
+    ``coef`` and the step sizes live in device arrays, so one graph serves every ODE step).
+    """
+
+    def __init__(self, config: GuidanceConfig, **kw) -> None:
+        super().__init__(config, **kw)
+        import warp as wp
+
+        from .kernels import primitives as prim
+        from .kernels.torch_bridge import to_warp, warp_scalar_type
+
+        dev = self.history.device
+        dtype = self.history.dtype
+        self.device = dev
+        self.scalar = warp_scalar_type(dtype)
+        self.vec9 = prim.vec9d if dtype == torch.float64 else prim.vec9f
+        self.vec3 = wp.vec3d if dtype == torch.float64 else wp.vec3f
+        self._box_tensors, self.box_arrays = _warp_boxes(self.boxes)
+        B, N, H = self.B, self.N, self.H
+        T = H + N
+        z = lambda *shape: torch.zeros(*shape, dtype=dtype, device=dev)
+        # torch owns the memory (zero-copy views); gradients are explicit tensors as well
+        self._t = dict(x_t=z(B, N, 9), v=z(B, N, 9), v_grad=z(B, N, 9), X=z(B, T, 9), X_grad=z(B, T, 9),
+                       rows=z(B, T, 9), cost=z(B), cost_grad=z(B), ones=torch.ones(B, dtype=dtype, device=dev),
+                       scale=z(B), coef=z(1), history=self.history.contiguous(), mean=self.mean.contiguous(),
+                       std=self.std.contiguous())
+        t = self._t
+        self.a = dict(
+            x_t=to_warp(t["x_t"]),
+            v=wp.from_torch(t["v"], grad=t["v_grad"], requires_grad=True),
+            X=wp.from_torch(t["X"], dtype=self.vec9, grad=t["X_grad"], requires_grad=True),
+            rows=to_warp(t["rows"], self.vec9),
+            cost=wp.from_torch(t["cost"], grad=t["cost_grad"], requires_grad=True),
+            ones=to_warp(t["ones"]),
+            scale=to_warp(t["scale"]),
+            coef=to_warp(t["coef"]),
+            history=to_warp(t["history"]),
+            mean=to_warp(t["mean"]),
+            std=to_warp(t["std"]),
+        )
+        if self.object_points is not None:
+            self._pts = self.object_points.contiguous()
+            self.a["points"] = to_warp(self._pts, self.vec3)
+        self.tape = wp.Tape()
+        self._graphs: dict[tuple, object] = {}
+        self._costs: torch.Tensor | None = None
+        self._lrs_t: torch.Tensor | None = None
+        self._wp = wp
+
+    def _buffers(self, K: int):
+        from .kernels.torch_bridge import to_warp
+
+        if self._costs is None or self._costs.shape[1] != K + 1:
+            self._costs = torch.zeros(self.B, K + 1, dtype=self.history.dtype, device=self.device)
+            self._lrs_t = torch.zeros(max(K, 1), dtype=self.history.dtype, device=self.device)
+            self.a["costs"] = to_warp(self._costs)
+            self.a["lrs"] = to_warp(self._lrs_t)
+            self._graphs.clear()
+
+    def _steps(self, K: int) -> None:
+        """Launch the K steps (and the final evaluation) with the current buffers."""
+        from .kernels import guidance as kg
+        from .kernels.costs import trajectory_cost
+
+        wp, a, S, c = self._wp, self.a, self.scalar, self.config
+        w_coll, w_rot, w_vel = c.weights
+        B, N, T = self.B, self.N, self.H + self.N
+        dev = a["v"].device
+        opts = dict(margin=c.margin, w_coll=w_coll, w_rot=w_rot, w_vel=w_vel, dt=c.traj_dt, start=self.H,
+                    junction=c.junction, vel_eps=c.vel_eps, object_points=a.get("points"))
+        for k in range(K + 1):
+            self.tape.reset()
+            with self.tape:
+                wp.launch(kg.compose_trajectory_kernel, dim=(B, T),
+                          inputs=[a["x_t"], a["v"], a["history"], a["mean"], a["std"], a["coef"]], outputs=[a["X"]], device=dev)
+                trajectory_cost(a["X"], *self.box_arrays, a["cost"], a["rows"], **opts)
+            wp.launch(kg.store_cost_kernel, dim=(B,), inputs=[a["cost"], k], outputs=[a["costs"]], device=dev, record_tape=False)
+            if k == K:
+                break
+            self.tape.backward(grads={a["cost"]: a["ones"]})
+            wp.launch(kg.clip_scale_kernel, dim=(B,), inputs=[a["v"].grad, a["lrs"], k, S(c.grad_clip or 0.0)],
+                      outputs=[a["scale"]], device=dev, record_tape=False)
+            wp.launch(kg.velocity_update_kernel, dim=(B, N, 9), inputs=[a["v"], a["v"].grad, a["scale"]], device=dev,
+                      record_tape=False)
+        self.tape.reset()
+
+    def _load_modules(self) -> None:
+        """Build/load every module the K-step loop launches before a CUDA graph capture (loading
+        inside a capture is not allowed on every driver), and only those."""
+        from .kernels import guidance as kg
+        from .kernels import trajectory_cost as tc
+
+        dev = self.a["v"].device
+        for kernel in (kg.compose_trajectory_kernel, kg.store_cost_kernel, kg.clip_scale_kernel,
+                       kg.velocity_update_kernel, tc.trajectory_cost_kernel):
+            self._wp.load_module(kernel.module, device=dev)
+
+    def _capture(self, K: int, device: str):
+        """Record the K-step loop as a CUDA graph.
+
+        CUDA cannot capture on the legacy default stream, which is torch's current stream unless the
+        caller set another, so the capture runs on a private stream; the graph is replayed on the
+        caller's stream.
+        """
+        wp = self._wp
+        stream = wp.Stream(device)
+        with wp.ScopedStream(stream), wp.ScopedCapture(device=device, stream=stream, force_module_load=False) as capture:
+            self._steps(K)
+        return capture.graph
+
+    def run(self, x_t: torch.Tensor, v: torch.Tensor, coef: float, lrs: Sequence[float]):
+        from .kernels.torch_bridge import launch_stream, warp_device
+
+        K = len(lrs)
+        self._buffers(K)
+        t, wp = self._t, self._wp
+        t["x_t"].copy_(x_t.detach())
+        t["v"].copy_(v.detach())
+        t["coef"].fill_(float(coef))
+        if K:
+            self._lrs_t[:K].copy_(torch.tensor(lrs, dtype=self._lrs_t.dtype))
+        with launch_stream(x_t):
+            if self.device.type == "cuda":
+                key = K
+                graph = self._graphs.get(key)
+                if graph is None:
+                    self._load_modules()
+                    graph = self._graphs[key] = self._capture(K, warp_device(x_t))
+                wp.capture_launch(graph)
+            else:
+                self._steps(K)
+        return t["v"].clone(), self._costs.clone()

@@ -1,0 +1,222 @@
+"""Raw-Warp entry points of the selective scan (wp.arrays in, wp.arrays out; no torch).
+
+``selective_scan_forward`` / ``selective_scan_backward`` launch the kernels of
+:mod:`.scan_forward` and :mod:`.scan_backward` on the arrays' device and Warp's current stream.
+Semantics (mamba-ssm ``selective_scan_fn``)::
+
+    dt = softplus(delta + delta_bias)         (bias / softplus only when given / asked)
+    h[t] = exp(dt[t] * A) * h[t-1] + dt[t] * B[:, t] * u[t],   h[-1] = 0
+    y[t] = C[:, t] . h[t] + D * u[t];   y *= silu(z)   (when z is given)
+
+Shapes (note the **time-major** sequences, unlike the torch API): ``u, delta, z, y: (batch, L, dim)``,
+``A: (dim, N)``, ``B, C: (batch, N, L)``, ``D, delta_bias: (dim,)``, ``last_state: (batch, dim, N)``;
+float32 or float64, contiguous.  Time-major puts consecutive channels at consecutive addresses,
+which is what the kernels' thread layout reads in one line per warp.
+Temporaries come from ``wp.empty`` on the current stream and are released on return.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .scan_backward import WINDOW, backward_prepare, reduce_over_channels, reduce_over_states, sum_parts, window_carries
+from .scan_forward import STATE_GROUP, chunk_carry_forward, chunk_combine, delta_prepare, scan_finish, scan_output
+
+__all__ = ["choose_chunk_len", "default_channel_parts", "selective_scan_forward", "selective_scan_backward", "STATE_GROUP", "WINDOW"]
+
+#: shortest time chunk the launcher will use (shorter chunks cost more in carries than they gain)
+MIN_CHUNK = 32
+#: resident threads per SM assumed when sizing the grid (Hopper/Ampere: 2048)
+THREADS_PER_SM = 2048
+
+
+def choose_chunk_len(batch: int, dim: int, n_state: int, length: int, device) -> int:
+    """Time-chunk length for the forward: ``length`` (one pass per lane) unless that leaves a GPU idle.
+
+    On CPU (Warp runs a launch on one thread) chunking only adds work, so the whole sequence is
+    one chunk.  On CUDA the (batch, dim, state-group) lanes are split into time chunks until
+    there are about as many threads as the GPU holds resident (``sm_count * 2048``), never
+    chunks shorter than ``MIN_CHUNK``.
+    """
+    dev = wp.get_device(device)
+    if not dev.is_cuda:
+        return max(length, 1)
+    lanes = batch * dim * -(-n_state // STATE_GROUP)
+    target = int(getattr(dev, "sm_count", 132) or 132) * THREADS_PER_SM
+    n_chunks = max(1, min(-(-target // max(lanes, 1)), length // MIN_CHUNK))
+    return max(1, -(-length // n_chunks))
+
+
+def default_channel_parts(batch: int, dim: int, n_state: int, n_win: int, device) -> int:
+    """How many interleaved slices of the channels the dB/dC reduction uses (1 on CPU).
+
+    Slice ``p`` of :data:`~.scan_backward.reduce_over_channels` sums channels ``p, p + P, ...``;
+    slices are summed afterwards (deterministically) by :data:`~.scan_backward.sum_parts`.
+    On CUDA a multiple of 32 (a warp reads 32 consecutive channels), enough to fill the GPU,
+    each slice still summing >= 16 channels when ``dim`` allows.
+    """
+    dev = wp.get_device(device)
+    if not dev.is_cuda:
+        return 1
+    if dim <= 32:
+        return dim
+    target = int(getattr(dev, "sm_count", 132) or 132) * THREADS_PER_SM
+    warps_wanted = -(-target // max(batch * n_win * n_state * 32, 1))
+    return max(32, min(32 * warps_wanted, (dim // 16) // 32 * 32))
+
+
+def _empty_like_dims(ndim: int, dtype, device) -> wp.array:
+    return wp.empty((0,) * ndim, dtype=dtype, device=device)
+
+
+def _or_empty(a: wp.array | None, ndim: int, dtype, device) -> tuple[wp.array, int]:
+    return (a, 1) if a is not None else (_empty_like_dims(ndim, dtype, device), 0)
+
+
+def selective_scan_forward(
+    u: wp.array,
+    delta: wp.array,
+    A: wp.array,
+    B: wp.array,
+    C: wp.array,
+    y: wp.array,
+    *,
+    D: wp.array | None = None,
+    z: wp.array | None = None,
+    delta_bias: wp.array | None = None,
+    delta_softplus: bool = False,
+    dt: wp.array | None = None,
+    y_pre: wp.array | None = None,
+    last_state: wp.array | None = None,
+    chunk_len: int | None = None,
+) -> None:
+    """Forward scan into ``y`` (B, L, D).
+
+    Optional outputs: ``dt`` (B, L, D) the effective step (kept for the backward), ``y_pre``
+    (B, L, D) the output before the ``silu(z)`` gate (needed by the backward when ``z`` is
+    given), ``last_state`` (B, D, N) the final ``h``.  ``chunk_len`` forces the time-chunk
+    length (``>= L``: one pass per lane group, no carries); default :func:`choose_chunk_len`.
+    """
+    device, dtype = u.device, u.dtype
+    batch, length, dim = u.shape
+    n_state = A.shape[1]
+    if chunk_len is None:
+        chunk_len = choose_chunk_len(batch, dim, n_state, length, device)
+    chunk_len = max(1, min(int(chunk_len), length))
+    n_chunks = -(-length // chunk_len)
+    n_groups = -(-n_state // STATE_GROUP)
+
+    bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
+    if dt is None:
+        dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
+    wp.launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
+
+    empty4 = _empty_like_dims(4, dtype, device)
+    start, has_start = empty4, 0
+    if n_chunks > 1:
+        carry_a = wp.empty((batch, n_chunks, n_state, dim), dtype=dtype, device=device)
+        start = wp.empty((batch, n_chunks, n_state, dim), dtype=dtype, device=device)
+        wp.launch(chunk_carry_forward, dim=(batch, n_chunks - 1, n_state, dim), inputs=[u, dt, A, B, chunk_len, carry_a, start], device=device)
+        wp.launch(
+            chunk_combine, dim=(batch, n_state, dim),
+            inputs=[carry_a, start, 1, empty4, 0, _empty_like_dims(3, dtype, device), 0], device=device,
+        )
+        has_start = 1
+
+    y_part = wp.empty((n_groups, batch, length, dim), dtype=dtype, device=device)
+    last, want_last = _or_empty(last_state, 3, dtype, device)
+    wp.launch(
+        scan_output, dim=(batch, n_groups, n_chunks, dim),
+        inputs=[u, dt, A, B, C, chunk_len, start, has_start, y_part, last, want_last], device=device,
+    )
+    d_arr, has_D = _or_empty(D, 1, dtype, device)
+    z_arr, has_z = _or_empty(z, 3, dtype, device)
+    if has_z and y_pre is None:
+        y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
+    pre = y_pre if has_z else _empty_like_dims(3, dtype, device)
+    wp.launch(scan_finish, dim=(batch, length, dim), inputs=[y_part, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
+
+
+def selective_scan_backward(
+    dy: wp.array,
+    u: wp.array,
+    delta: wp.array,
+    dt: wp.array,
+    A: wp.array,
+    B: wp.array,
+    C: wp.array,
+    du: wp.array,
+    ddelta: wp.array,
+    dA: wp.array,
+    dB: wp.array,
+    dC: wp.array,
+    *,
+    D: wp.array | None = None,
+    dD: wp.array | None = None,
+    z: wp.array | None = None,
+    y_pre: wp.array | None = None,
+    dz: wp.array | None = None,
+    delta_bias: wp.array | None = None,
+    ddelta_bias: wp.array | None = None,
+    delta_softplus: bool = False,
+    dlast_state: wp.array | None = None,
+    channel_parts: int | None = None,
+) -> None:
+    """Gradients of a loss through :func:`selective_scan_forward`, written into the ``d*`` arrays.
+
+    ``dy`` (B, L, D) is dL/dy (time-major like every sequence here); ``dlast_state`` (B, D, N), if given, dL/d last_state.  ``dt`` and
+    ``y_pre`` are the forward's saved outputs (``y_pre`` needed when ``z`` is given).  ``dA``,
+    ``dD`` and ``ddelta_bias`` are overwritten (zeroed here, then accumulated).  ``dD`` /
+    ``dz`` / ``ddelta_bias`` are required exactly when ``D`` / ``z`` / ``delta_bias`` are given.
+    ``channel_parts`` forces the number of channel slices of the dB/dC reduction
+    (default :func:`default_channel_parts`).
+    """
+    device, dtype = u.device, u.dtype
+    batch, length, dim = u.shape
+    n_state = A.shape[1]
+    n_win = -(-length // WINDOW)
+    e1 = _empty_like_dims(1, dtype, device)
+
+    has_z = int(z is not None)
+    g = wp.empty((batch, length, dim), dtype=dtype, device=device) if has_z else dy
+    if has_z:
+        wp.launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
+
+    carry_a = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
+    h_start = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
+    q_in = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
+    n_groups = -(-n_state // STATE_GROUP)
+    wp.launch(window_carries, dim=(batch, n_groups, n_win, dim), inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in], device=device)
+    q_end, has_q_end = _or_empty(dlast_state, 3, dtype, device)
+    wp.launch(chunk_combine, dim=(batch, n_state, dim), inputs=[carry_a, h_start, 1, q_in, 1, q_end, has_q_end], device=device)
+    del carry_a
+
+    dA.zero_()
+    d_arr, has_D = _or_empty(D, 1, dtype, device)
+    dD_arr = dD if has_D else e1
+    bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
+    dbias_arr = ddelta_bias if has_bias else e1
+    if has_D:
+        dD.zero_()
+    if has_bias:
+        ddelta_bias.zero_()
+    wp.launch(
+        reduce_over_states, dim=(batch, n_win, dim),
+        inputs=[u, delta, dt, A, B, C, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), g, h_start, q_in,
+                du, ddelta, dA, dD_arr, dbias_arr],
+        device=device,
+    )
+    if channel_parts is None:
+        channel_parts = default_channel_parts(batch, dim, n_state, n_win, device)
+    n_parts = max(1, min(int(channel_parts), dim))
+    if n_parts == 1:
+        dB_part, dC_part = dB.reshape((batch, n_state, length, 1)), dC.reshape((batch, n_state, length, 1))
+    else:
+        dB_part = wp.empty((batch, n_state, length, n_parts), dtype=dtype, device=device)
+        dC_part = wp.empty((batch, n_state, length, n_parts), dtype=dtype, device=device)
+    wp.launch(
+        reduce_over_channels, dim=(batch, n_win, n_state, n_parts),
+        inputs=[u, dt, A, B, C, g, h_start, q_in, dB_part, dC_part], device=device,
+    )
+    if n_parts > 1:
+        wp.launch(sum_parts, dim=(batch, n_state, length), inputs=[dB_part, dC_part, dB, dC], device=device)

@@ -1,0 +1,132 @@
+"""The three guidance backends (fused Warp kernel, Warp tape, torch autograd) compute the same
+thing: fresh random scenes, every option, float32 to 1e-5 and float64 to 1e-10; CUDA when present."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from egoflow_warp.geometry import axis_angle_to_matrix
+from egoflow_warp.guidance import Guidance, GuidanceConfig, guide_velocity, resolve_backend
+from egoflow_warp.scene import Boxes
+
+B, H, N, M = 5, 6, 18, 7
+
+CASES = {
+    "paper": dict(),
+    "clip+cosine+junction": dict(grad_clip=5.0, lr_schedule="cosine", junction=True),
+    "smooth+clean_sample": dict(vel_eps=1.5, target="clean_sample", lr=0.002),  # coef t = 0.6: a 144x larger step
+    "collision_only+ode_schedule": dict(rotation=False, velocity=False, lr_schedule="linear", lr_schedule_over="ode"),
+}
+
+
+class Affine:
+    def __init__(self, mean, std):
+        self.mean, self.std = mean, std
+
+
+def random_problem(seed: int, dtype=torch.float32, device="cpu", *, shared_boxes=False, shared_history=False):
+    """Boxes around the trajectories (so the hinge is active for some frames), a normaliser."""
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)
+    n = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+    lead = () if shared_boxes else (B,)
+    valid = r(*lead, M) > 0.15
+    boxes = Boxes(r(*lead, M, 3) * 1.2 - 0.6, 0.1 + 0.4 * r(*lead, M, 3), axis_angle_to_matrix(n(*lead, M, 3)), valid)
+    s = torch.linspace(0, 1, H + N, dtype=torch.float64)[None, :, None]
+    p = (r(B, 1, 3) - 0.5) + s * (r(B, 1, 3) - 0.5) + 0.02 * n(B, H + N, 3)
+    rot = torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=torch.float64) + 0.05 * n(B, H + N, 6).cumsum(1)
+    traj = torch.cat([p, rot], -1)
+    norm = Affine(0.1 * n(9), 0.5 + r(9))
+    xn = (traj - norm.mean) / norm.std
+    hist = xn[:1, :H] if shared_history else xn[:, :H]
+    x_t = xn[:, H:]
+    v = 0.3 * n(B, N, 9)
+    cast = lambda t: t.to(dtype=dtype, device=device)
+    return (cast(x_t), cast(v), boxes.to(device=device, dtype=dtype), cast(hist),
+            Affine(cast(norm.mean), cast(norm.std)))
+
+
+def run_all(problem, options, backends=("fused", "tape", "torch"), steps=8, dt=0.05, t=0.6, points=None):
+    x_t, v, boxes, hist, norm = problem
+    out = {}
+    options = dict(options)
+    lr = options.pop("lr", 0.02)
+    for backend in backends:
+        cfg = GuidanceConfig(steps=steps, lr=lr, backend=backend, **options)
+        out[backend] = guide_velocity(x_t, v, dt, boxes, cfg, history=hist, normalizer=norm, t=t,
+                                      object_points=points, return_costs=True)
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_backends_agree_float32(case):
+    for seed, shared in ((0, False), (1, True)):
+        problem = random_problem(seed, shared_boxes=shared, shared_history=shared)
+        out = run_all(problem, CASES[case])
+        v_ref, c_ref = out["torch"]
+        assert float((c_ref[:, 0] - c_ref[:, -1]).max()) > 0  # guidance did something
+        for backend in ("fused", "tape"):
+            v, c = out[backend]
+            torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5, msg=f"{case} {backend} seed {seed}")
+            torch.testing.assert_close(c, c_ref, rtol=1e-5, atol=1e-5)
+        # the fused kernel must match the tape path to 1e-5
+        torch.testing.assert_close(out["fused"][0], out["tape"][0], rtol=1e-5, atol=1e-5)
+
+
+def test_backends_agree_float64():
+    problem = random_problem(2, dtype=torch.float64)
+    out = run_all(problem, dict(grad_clip=20.0, junction=True), steps=12)
+    for backend in ("fused", "tape"):
+        torch.testing.assert_close(out[backend][0], out["torch"][0], rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(out[backend][1], out["torch"][1], rtol=1e-10, atol=1e-10)
+
+
+def test_object_points_tape_matches_torch_and_auto_falls_back_to_tape():
+    problem = random_problem(3)
+    pts = torch.tensor([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0], [0.0, 0.04, 0.03], [0.0, -0.04, -0.03]])
+    out = run_all(problem, {}, backends=("tape", "torch"), points=pts)
+    torch.testing.assert_close(out["tape"][0], out["torch"][0], rtol=1e-5, atol=1e-5)
+    assert resolve_backend(GuidanceConfig(), pts) == "tape"
+    assert resolve_backend(GuidanceConfig(), None) == "fused"
+
+
+def test_guidance_object_reuses_buffers_across_calls():
+    x_t, v, boxes, hist, norm = random_problem(4)
+    for backend in ("fused", "tape"):
+        g = Guidance(boxes, GuidanceConfig(steps=4, lr=0.02, backend=backend), history=hist, normalizer=norm)
+        ref = Guidance(boxes, GuidanceConfig(steps=4, lr=0.02, backend="torch"), history=hist, normalizer=norm)
+        for dt in (0.05, 0.1):  # a second call with a new coefficient replays the same buffers
+            torch.testing.assert_close(g.refine_velocity(x_t, v, dt), ref.refine_velocity(x_t, v, dt), rtol=1e-5, atol=1e-5)
+        assert len(g._runners) == 1
+        cost, grad = g.cost_and_grad(x_t)
+        cost_r, grad_r = ref.cost_and_grad(x_t)
+        torch.testing.assert_close(cost, cost_r, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(grad, grad_r, rtol=1e-4, atol=1e-4)
+
+
+def test_zero_steps_returns_the_input_velocity():
+    x_t, v, boxes, hist, norm = random_problem(5)
+    for backend in ("fused", "tape", "torch"):
+        out, costs = guide_velocity(x_t, v, 0.05, boxes, GuidanceConfig(steps=0, backend=backend), history=hist,
+                                    normalizer=norm, return_costs=True)
+        assert torch.equal(out, v) and costs.shape == (B, 1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("case", ["paper", "clip+cosine+junction"])
+def test_cuda_backends_agree_with_cpu(case):
+    """On the GPU: fused (one block per trajectory) and tape (CUDA-graph replay, twice) against the
+    torch reference on the GPU and the CPU result."""
+    cpu = run_all(random_problem(6), CASES[case])
+    problem = random_problem(6, device="cuda")
+    x_t, v, boxes, hist, norm = problem
+    gpu = run_all(problem, CASES[case])
+    for backend in ("fused", "tape", "torch"):
+        torch.testing.assert_close(gpu[backend][0].cpu(), cpu["torch"][0], rtol=1e-4, atol=1e-4, msg=backend)
+    torch.testing.assert_close(gpu["fused"][0], gpu["tape"][0], rtol=1e-5, atol=1e-5)
+    g = Guidance(boxes, GuidanceConfig(steps=8, backend="tape", **{"lr": 0.02, **CASES[case]}), history=hist, normalizer=norm)
+    first = g.refine_velocity(x_t, v, 0.05, t=0.6)
+    again = g.refine_velocity(x_t, v, 0.05, t=0.6)  # graph replay
+    assert torch.equal(first, again)
+    torch.testing.assert_close(first, gpu["torch"][0], rtol=1e-5, atol=1e-5)

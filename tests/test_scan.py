@@ -1,0 +1,304 @@
+"""Warp selective scan vs the sequential torch reference: outputs, every input gradient, edges."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from egoflow_warp.kernels import selective_scan
+from egoflow_warp.reference import selective_scan_ref
+
+OPTION_SETS = {
+    "plain": {},
+    "all": {"D": True, "z": True, "delta_bias": True, "delta_softplus": True, "return_last_state": True},
+    "D_softplus": {"D": True, "delta_softplus": True},
+    "z_last": {"z": True, "return_last_state": True},
+    "bias_no_softplus": {"delta_bias": True, "return_last_state": True},
+}
+
+
+def make_inputs(batch, dim, n_state, length, *, dtype=torch.float64, device="cpu", seed=0, opts=None, a_scale=1.0):
+    """Fresh random inputs; delta around 0 so softplus(delta) spans ~(0.1, 3)."""
+    opts = opts or {}
+    gen = torch.Generator().manual_seed(seed)
+
+    def rnd(*shape, scale=1.0, shift=0.0):
+        return (torch.randn(*shape, generator=gen, dtype=torch.float64) * scale + shift).to(dtype=dtype, device=device)
+
+    delta = rnd(batch, dim, length, scale=0.5)
+    if not opts.get("delta_softplus"):
+        delta = delta.abs() + 0.05  # a valid step without the softplus
+    tensors = {
+        "u": rnd(batch, dim, length),
+        "delta": delta,
+        "A": -(torch.rand(dim, n_state, generator=gen, dtype=torch.float64) * 2 + 0.05).to(dtype=dtype, device=device) * a_scale,
+        "B": rnd(batch, n_state, length),
+        "C": rnd(batch, n_state, length),
+    }
+    kwargs = {}
+    if opts.get("D"):
+        kwargs["D"] = rnd(dim)
+    if opts.get("z"):
+        kwargs["z"] = rnd(batch, dim, length)
+    if opts.get("delta_bias"):
+        kwargs["delta_bias"] = rnd(dim, scale=0.3)
+    flags = {"delta_softplus": bool(opts.get("delta_softplus")), "return_last_state": bool(opts.get("return_last_state"))}
+    return tensors, kwargs, flags
+
+
+def run_with_grads(fn, tensors, kwargs, flags, upstream_seed=1, **extra):
+    """Outputs and the gradients of a random linear functional of them w.r.t. every input tensor."""
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in {**tensors, **kwargs}.items()}
+    out = fn(*(leaves[k] for k in ("u", "delta", "A", "B", "C")), **{k: leaves[k] for k in kwargs}, **flags, **extra)
+    outs = out if isinstance(out, tuple) else (out,)
+    gen = torch.Generator().manual_seed(upstream_seed)
+    loss = sum((o * torch.randn(o.shape, generator=gen, dtype=torch.float64).to(o)).sum() for o in outs)
+    grads = torch.autograd.grad(loss, list(leaves.values()))
+    return [o.detach() for o in outs], dict(zip(leaves, grads))
+
+
+def assert_close(actual, expected, *, rtol, atol, what):
+    scale = expected.abs().max().clamp(min=1.0)
+    err = (actual - expected).abs().max()
+    assert torch.isfinite(actual).all(), f"{what}: non-finite values"
+    assert err <= atol * scale + rtol * scale, f"{what}: max abs error {err:.3e} (scale {scale:.3e})"
+
+
+# (L, N) pairs covering L in {1, 7, 64, 257, 1024} and N in {1, 16, 256}, cycling the option sets
+CASES = [
+    (1, 16, "all"),
+    (1, 1, "plain"),
+    (7, 1, "all"),
+    (7, 256, "z_last"),
+    (64, 16, "D_softplus"),
+    (64, 256, "all"),
+    (257, 1, "bias_no_softplus"),
+    (257, 16, "all"),
+    (1024, 16, "z_last"),
+    (1024, 1, "all"),
+]
+
+
+@pytest.mark.parametrize("length,n_state,opt_name", CASES)
+def test_matches_reference_float64(length, n_state, opt_name):
+    tensors, kwargs, flags = make_inputs(2, 3, n_state, length, opts=OPTION_SETS[opt_name], seed=length * 7 + n_state)
+    ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
+    # both forward variants forced explicitly: one pass per lane group, and the chunked scan
+    for chunk in (length, max(1, length // 5)):
+        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk)
+        for i, (o, r) in enumerate(zip(out, ref_out)):
+            assert o.shape == r.shape
+            assert_close(o, r, rtol=1e-10, atol=1e-12, what=f"output {i} (chunk {chunk})")
+        for name, r in ref_grads.items():
+            assert grads[name].shape == r.shape
+            assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"d{name} (chunk {chunk})")
+
+
+def test_float32_close_to_float64_reference():
+    tensors, kwargs, flags = make_inputs(2, 4, 20, 100, dtype=torch.float32, opts=OPTION_SETS["all"], seed=3)
+    out, grads = run_with_grads(selective_scan, tensors, kwargs, flags)
+    t64 = {k: v.double() for k, v in tensors.items()}
+    k64 = {k: v.double() for k, v in kwargs.items()}
+    ref_out, ref_grads = run_with_grads(selective_scan_ref, t64, k64, flags)
+    for o, r in zip(out, ref_out):
+        assert o.dtype == torch.float32
+        assert_close(o.double(), r, rtol=2e-5, atol=2e-6, what="output")
+    for name, r in ref_grads.items():
+        assert grads[name].dtype == torch.float32
+        assert_close(grads[name].double(), r, rtol=5e-5, atol=5e-6, what=f"d{name}")
+
+
+@pytest.mark.parametrize("chunk", [None, 2])
+def test_gradcheck_float64(chunk):
+    tensors, kwargs, flags = make_inputs(2, 2, 3, 6, opts=OPTION_SETS["all"], seed=11)
+    names = list(tensors) + list(kwargs)
+    leaves = [v.clone().requires_grad_(True) for v in {**tensors, **kwargs}.values()]
+
+    def fn(*xs):
+        named = dict(zip(names, xs))
+        return selective_scan(
+            named["u"], named["delta"], named["A"], named["B"], named["C"],
+            D=named["D"], z=named["z"], delta_bias=named["delta_bias"], **flags, chunk_size=chunk,
+        )
+
+    assert torch.autograd.gradcheck(fn, leaves, eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+def test_hand_computed_single_state():
+    # N = 1, dim = 1: h1 = dt*B*u, h2 = exp(dt A) h1 + dt B u, y = C h + D u
+    u = torch.tensor([[[1.0, 2.0]]], dtype=torch.float64)
+    delta = torch.tensor([[[0.5, 0.25]]], dtype=torch.float64)
+    A = torch.tensor([[-2.0]], dtype=torch.float64)
+    B = torch.tensor([[[3.0, -1.0]]], dtype=torch.float64)
+    C = torch.tensor([[[0.5, 4.0]]], dtype=torch.float64)
+    D = torch.tensor([10.0], dtype=torch.float64)
+    y, last = selective_scan(u, delta, A, B, C, D=D, return_last_state=True)
+    h1 = 0.5 * 3.0 * 1.0
+    h2 = math.exp(0.25 * -2.0) * h1 + 0.25 * -1.0 * 2.0
+    expected = torch.tensor([[[0.5 * h1 + 10.0, 4.0 * h2 + 20.0]]], dtype=torch.float64)
+    torch.testing.assert_close(y, expected, rtol=1e-14, atol=1e-14)
+    torch.testing.assert_close(last, torch.tensor([[[h2]]], dtype=torch.float64), rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize("chunk", [None, 300])
+def test_stable_long_and_very_negative_decay(chunk):
+    # L = 4096; dt * A down to about -3e4 (exp underflows to exactly 0) mixed with slow decays
+    length, n_state = 4096, 4
+    tensors, kwargs, flags = make_inputs(1, 2, n_state, length, opts=OPTION_SETS["all"], seed=5)
+    tensors["A"] = torch.tensor([[-1e4, -1.0, -1e-3, -3e2], [-5e3, -1e-2, -20.0, -1e-4]], dtype=torch.float64)
+    tensors["delta"] = tensors["delta"] * 4.0  # softplus(delta) up to ~10
+    ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
+    out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk)
+    for o, r in zip(out, ref_out):
+        assert_close(o, r, rtol=1e-9, atol=1e-11, what="output")
+    for name, r in ref_grads.items():
+        assert_close(grads[name], r, rtol=1e-9, atol=1e-11, what=f"d{name}")
+
+
+def test_float32_long_sequence_finite_and_accurate():
+    tensors, kwargs, flags = make_inputs(1, 2, 16, 4096, dtype=torch.float32, opts=OPTION_SETS["all"], seed=8, a_scale=50.0)
+    out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=512)
+    ref_out, ref_grads = run_with_grads(
+        selective_scan_ref, {k: v.double() for k, v in tensors.items()}, {k: v.double() for k, v in kwargs.items()}, flags
+    )
+    for o, r in zip(out, ref_out):
+        assert_close(o.double(), r, rtol=1e-5, atol=1e-6, what="output")
+    for name, r in ref_grads.items():
+        assert_close(grads[name].double(), r, rtol=1e-4, atol=1e-5, what=f"d{name}")
+
+
+def test_non_contiguous_inputs():
+    tensors, kwargs, flags = make_inputs(2, 3, 5, 9, opts=OPTION_SETS["all"], seed=4)
+    u_t = tensors["u"].transpose(0, 1).contiguous().transpose(0, 1)  # same values, not contiguous
+    assert not u_t.is_contiguous()
+    y = selective_scan(u_t, tensors["delta"], tensors["A"], tensors["B"], tensors["C"], **kwargs, **flags)
+    y_ref = selective_scan_ref(tensors["u"], tensors["delta"], tensors["A"], tensors["B"], tensors["C"], **kwargs, **flags)
+    torch.testing.assert_close(y[0], y_ref[0], rtol=1e-12, atol=1e-12)
+
+
+def _good():
+    tensors, _, _ = make_inputs(2, 3, 4, 5, dtype=torch.float32)
+    return tensors
+
+
+@pytest.mark.parametrize(
+    "name,bad",
+    [
+        ("u", lambda t: t["u"][0]),
+        ("u", lambda t: t["u"].to(torch.int32)),
+        ("delta", lambda t: t["delta"][..., :-1]),
+        ("delta", lambda t: t["delta"].double()),
+        ("A", lambda t: t["A"][:-1]),
+        ("A", lambda t: torch.complex(t["A"], t["A"])),
+        ("B", lambda t: t["B"][:, :-1]),
+        ("C", lambda t: t["C"][..., :-1]),
+        ("u", lambda t: t["u"].masked_fill(torch.zeros_like(t["u"], dtype=torch.bool).index_fill_(2, torch.tensor([1]), True), float("nan"))),
+        ("B", lambda t: t["B"] / 0.0),
+        ("u", lambda t: [1.0]),
+    ],
+)
+def test_bad_inputs_raise(name, bad):
+    t = _good()
+    t[name] = bad(t)
+    with pytest.raises(ValueError, match=f"^{name}"):
+        selective_scan(t["u"], t["delta"], t["A"], t["B"], t["C"])
+
+
+@pytest.mark.parametrize(
+    "name,value",
+    [("D", torch.ones(4)), ("z", torch.ones(2, 3, 4)), ("delta_bias", torch.ones(3, dtype=torch.float64)), ("D", torch.full((3,), float("inf")))],
+)
+def test_bad_optional_inputs_raise(name, value):
+    t = _good()
+    with pytest.raises(ValueError, match=f"^{name}"):
+        selective_scan(t["u"], t["delta"], t["A"], t["B"], t["C"], **{name: value})
+
+
+def test_bad_chunk_size_and_empty_length_raise():
+    t = _good()
+    with pytest.raises(ValueError, match="^chunk_size"):
+        selective_scan(t["u"], t["delta"], t["A"], t["B"], t["C"], chunk_size=0)
+    with pytest.raises(ValueError, match="^u"):
+        selective_scan(t["u"][..., :0], t["delta"][..., :0], t["A"], t["B"][..., :0], t["C"][..., :0])
+
+
+def test_raw_warp_entry_point_matches_torch_path():
+    import warp as wp
+
+    from egoflow_warp.kernels import selective_scan_forward
+    from egoflow_warp.kernels.scan import choose_chunk_len
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    tensors, kwargs, flags = make_inputs(2, 3, 18, 20, opts=OPTION_SETS["D_softplus"], seed=9)
+    tm = {k: (v.transpose(1, 2).contiguous() if k in ("u", "delta") else v) for k, v in tensors.items()}  # time-major
+    y = torch.empty_like(tm["u"])  # (batch, L, dim)
+    selective_scan_forward(
+        *(to_warp(tm[k]) for k in ("u", "delta", "A", "B", "C")), to_warp(y),
+        D=to_warp(kwargs["D"]), delta_softplus=True,
+    )
+    wp.synchronize()
+    y_ref = selective_scan_ref(*(tensors[k] for k in ("u", "delta", "A", "B", "C")), **kwargs, **flags)
+    torch.testing.assert_close(y.transpose(1, 2), y_ref, rtol=1e-12, atol=1e-12)
+    assert choose_chunk_len(2, 3, 18, 20, "cpu") == 20  # CPU: one pass per lane group
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (2, 4, 16, 2048), (3, 5, 17, 257), (2, 80, 20, 100)])
+def test_cuda_matches_reference(dtype, shape):
+    batch, dim, n_state, length = shape
+    tensors, kwargs, flags = make_inputs(batch, dim, n_state, length, dtype=dtype, device="cuda", opts=OPTION_SETS["all"], seed=21)
+    ref_out, ref_grads = run_with_grads(
+        selective_scan_ref, {k: v.double() for k, v in tensors.items()}, {k: v.double() for k, v in kwargs.items()}, flags
+    )
+    tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+    for chunk in (None, length, 32):  # automatic choice, one pass per lane group, chunked
+        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk)
+        for o, r in zip(out, ref_out):
+            assert o.device.type == "cuda" and o.dtype == dtype
+            assert_close(o.double(), r, what=f"output (chunk {chunk})", **tol)
+        for name, r in ref_grads.items():
+            assert_close(grads[name].double(), r, what=f"d{name} (chunk {chunk})", **tol)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_device_mismatch_raises():
+    t = _good()
+    with pytest.raises(ValueError, match="^B"):
+        selective_scan(t["u"].cuda(), t["delta"].cuda(), t["A"].cuda(), t["B"], t["C"].cuda())
+
+
+def test_raw_backward_channel_slices_match_single_pass():
+    # the CUDA launcher splits the dB/dC reduction over channel slices; force it on CPU too
+    import warp as wp
+
+    from egoflow_warp.kernels import selective_scan_backward, selective_scan_forward
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    tensors, kwargs, flags = make_inputs(2, 7, 5, 19, opts=OPTION_SETS["D_softplus"], seed=12)
+    u, delta = (tensors[k].transpose(1, 2).contiguous() for k in ("u", "delta"))  # time-major (batch, L, dim)
+    A, B, C = (tensors[k] for k in ("A", "B", "C"))
+    y, dt = torch.empty_like(u), torch.empty_like(u)
+    selective_scan_forward(*(to_warp(t) for t in (u, delta, A, B, C)), to_warp(y), D=to_warp(kwargs["D"]), delta_softplus=True, dt=to_warp(dt))
+    dy = torch.randn_like(u)
+    results = []
+    for parts in (1, 3, 7):
+        grads = [torch.empty_like(t) for t in (u, delta, A, B, C, kwargs["D"])]
+        selective_scan_backward(
+            to_warp(dy), to_warp(u), to_warp(delta), to_warp(dt), to_warp(A), to_warp(B), to_warp(C),
+            *(to_warp(g) for g in grads[:5]), D=to_warp(kwargs["D"]), dD=to_warp(grads[5]), delta_softplus=True,
+            channel_parts=parts,
+        )
+        wp.synchronize()
+        results.append(grads)
+    leaves = [t.clone().requires_grad_(True) for t in (tensors["u"], tensors["delta"], A, B, C, kwargs["D"])]
+    y_ref = selective_scan_ref(*leaves[:5], D=leaves[5], delta_softplus=True)
+    ref = list(torch.autograd.grad(y_ref, leaves, dy.transpose(1, 2)))
+    ref[0], ref[1] = ref[0].transpose(1, 2), ref[1].transpose(1, 2)  # time-major like the raw outputs
+    single, *sliced = results
+    for i, r in enumerate(ref):
+        torch.testing.assert_close(single[i], r, rtol=1e-10, atol=1e-12)
+        for other in sliced:
+            torch.testing.assert_close(other[i], single[i], rtol=1e-12, atol=1e-13)
