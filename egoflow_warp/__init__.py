@@ -6,7 +6,6 @@ kernels compile, and optional dependencies (newton, coal, matplotlib) load, only
 
 from __future__ import annotations
 
-
 from .geometry import (
     geodesic_distance,
     matrix_to_quaternion,
@@ -34,7 +33,7 @@ _LAZY = {
     "integrate": "sampling",
     "sample": "sampling",
 }
-_SUBMODULES = {"costs", "reference", "guidance", "sampling", "metrics", "data", "bench", "viz", "kernels", "model", "cli", "demo_scene"}
+_SUBMODULES = {"costs", "reference", "guidance", "sampling", "data", "bench", "viz", "kernels", "model", "cli", "demo_scene"}
 
 __all__ = [
     "Boxes",

@@ -6,8 +6,10 @@ coerces silently: a wrong dtype or device is an error, not a conversion.
 
 from __future__ import annotations
 
+import numbers
 from typing import Sequence
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -76,15 +78,21 @@ def check_same_device(**tensors: torch.Tensor | None) -> torch.device:
     return next(iter(devices.values()))
 
 
+def _is_real(value: object) -> bool:
+    # bool is an int subclass: ``True`` as a step size or weight is a bug, not the number 1.
+    # numbers.Real also admits numpy scalars (np.float32 is not a float subclass).
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def check_positive(name: str, value: float) -> float:
-    """A finite scalar > 0."""
-    if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
+    """A finite real scalar > 0 (not a bool), returned as a Python float."""
+    if not (_is_real(value) and 0 < value < float("inf")):
         raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
     return float(value)
 
 
 def check_nonnegative(name: str, value: float) -> float:
-    """A finite scalar >= 0."""
-    if not (isinstance(value, (int, float)) and value >= 0 and value < float("inf")):
+    """A finite real scalar >= 0 (not a bool), returned as a Python float."""
+    if not (_is_real(value) and 0 <= value < float("inf")):
         raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
     return float(value)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+__all__ = ["main", "GROUPS"]
+
 # group -> (module with main(argv), one-line help)
 GROUPS = {
     "bench": ("egoflow_warp.bench", "benchmarks: costs | guidance | scan (Warp vs reference, side by side)"),
@@ -18,7 +20,7 @@ GROUPS = {
 
 
 def _usage() -> str:
-    lines = ["usage: egoflow-warp <group> [args...]", "", "groups:"]
+    lines = ["usage: egoflow-warp <group> [args...]   (egoflow-warp <group> --help for a group's commands)", "", "groups:"]
     lines += [f"  {name:<10} {help_}" for name, (_, help_) in GROUPS.items()]
     return "\n".join(lines)
 

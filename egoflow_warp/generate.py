@@ -72,7 +72,11 @@ def trajectory_report(traj: torch.Tensor, boxes: Boxes, *, start: int, margin: f
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="egoflow-warp generate", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="egoflow-warp generate",
+        description="Trajectories for the built-in kitchen scene: a trajectory source (default: the naive straight "
+                    "line), then gradient guidance as a trajectory optimiser; prints costs before/after and writes a "
+                    "PNG and an .npz under --out-dir.")
     ap.add_argument("--source", default="straight", help=f"trajectory source: {', '.join(SOURCES)} (default straight)")
     ap.add_argument("--num-samples", type=int, default=1, help="trajectories to generate (default 1)")
     ap.add_argument("--frames", type=int, default=80, help="frames T (default 80 = 4 s at 20 fps)")

@@ -31,6 +31,15 @@ Backends (``GuidanceConfig.backend``), all computing the same thing:
   replayed (cached in a :class:`Guidance`).
 * ``"torch"``: the reference, torch autograd over :mod:`egoflow_warp.reference.costs`.
 * ``"auto"`` (default): ``"fused"``, or ``"tape"`` when ``object_points`` is given.
+
+The fused backend has kernels computing the same thing (``GuidanceConfig.fused_variant``):
+``"v1"`` (:func:`egoflow_warp.kernels.guidance.fused_guidance_kernel`), ``"v2"``
+(:func:`egoflow_warp.kernels.guidance_v2.fused_guidance_v2_kernel`: each smoothness term evaluated
+once per inner step, two barriers per step, per-frame box candidate lists) and ``"v2r"`` (v2
+capped at 128 registers per thread on CUDA, so 8 blocks of 64 threads share an SM; identical to
+v2 on CPU). ``"auto"`` (default) takes the fastest *measured* one per device: v2 on CPU (1.5-1.9x
+faster than v1 on the 2-core CPU, bitwise the same result) and v1 on CUDA (the one timed on an
+H100; v2/v2r have not run on a GPU yet).
 """
 
 from __future__ import annotations
@@ -44,12 +53,14 @@ import torch
 from .checks import check_nonnegative, check_positive, check_same_device, check_tensor
 from .scene import Boxes
 
-__all__ = ["GuidanceConfig", "guide_velocity", "Guidance", "Normalizer", "lr_steps", "TARGETS", "BACKENDS", "LR_SCHEDULES"]
+__all__ = ["GuidanceConfig", "guide_velocity", "Guidance", "Normalizer", "lr_steps", "TARGETS", "BACKENDS", "LR_SCHEDULES",
+           "FUSED_VARIANTS"]
 
 TARGETS = ("next_state", "clean_sample")
 BACKENDS = ("auto", "fused", "tape", "torch")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 LR_SCHEDULE_OVER = ("inner", "ode")
+FUSED_VARIANTS = ("auto", "v1", "v2", "v2r")
 
 
 class Normalizer(Protocol):
@@ -89,6 +100,9 @@ class GuidanceConfig:
       steps damp chatter), or ``"ode"``: over the sampling run (``s = 1 - t``, needs ``t``; strong
       guidance while noisy, gentle near the data).
     * ``backend``: ``"auto" | "fused" | "tape" | "torch"`` (module docstring).
+    * ``fused_variant``: ``"auto" | "v1" | "v2" | "v2r"``, the kernel of the fused backend (module
+      docstring); all give the same result up to float rounding (on CPU bitwise), they differ
+      only in speed.
 
     Invalid values raise ``ValueError`` naming the field.
     """
@@ -110,6 +124,7 @@ class GuidanceConfig:
     lr_schedule: str = "constant"
     lr_schedule_over: str = "inner"
     backend: str = "auto"
+    fused_variant: str = "auto"
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -123,7 +138,8 @@ class GuidanceConfig:
         if self.grad_clip is not None:
             check_positive("grad_clip", self.grad_clip)
         for name, allowed in (("target", TARGETS), ("lr_schedule", LR_SCHEDULES),
-                              ("lr_schedule_over", LR_SCHEDULE_OVER), ("backend", BACKENDS)):
+                              ("lr_schedule_over", LR_SCHEDULE_OVER), ("backend", BACKENDS),
+                              ("fused_variant", FUSED_VARIANTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
 

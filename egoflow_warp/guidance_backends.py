@@ -14,11 +14,16 @@ import torch
 from .guidance import GuidanceConfig
 from .scene import Boxes
 
-__all__ = ["FusedRunner", "TapeRunner", "TorchRunner", "default_block_dim", "CULL_LOOKAHEAD"]
+__all__ = ["FusedRunner", "TapeRunner", "TorchRunner", "default_block_dim", "CULL_LOOKAHEAD", "LIST_REACH"]
 
 #: How far beyond the margin (metres) a full collision evaluation of the fused kernel looks:
 #: a frame is then skipped until it has moved ``CULL_LOOKAHEAD`` (see ``fused_guidance_kernel``).
 CULL_LOOKAHEAD = 0.1
+
+#: Fused kernel ``"v2"``: a full collision evaluation lists the boxes that can come closer than the
+#: cutoff while the frame moves up to ``LIST_REACH`` metres; re-evaluations within that distance
+#: scan only the list (see ``fused_guidance_v2_kernel``).
+LIST_REACH = 0.2
 
 
 def default_block_dim(N: int, device: torch.device) -> int:
@@ -89,8 +94,19 @@ def _warp_boxes(boxes: Boxes):
     return tensors, arrays  # keep the tensors alive with the zero-copy arrays
 
 
+def _packed_boxes(tensors) -> torch.Tensor:
+    """``(Bb, M, 16)`` = ``[center, size, rotation (row-major), valid]`` (``kernels.guidance_v2.BOX_CHANNELS``)
+    from the ``(centers, rotations, sizes, valid)`` tensors of :func:`_warp_boxes`."""
+    center, rotation, size, valid = tensors
+    return torch.cat([center, size, rotation.flatten(-2), valid.to(center.dtype)[..., None]], -1).contiguous()
+
+
 class FusedRunner(_RunnerBase):
-    """One launch of :func:`egoflow_warp.kernels.guidance.fused_guidance_kernel` per call."""
+    """One launch of the fused guidance kernel per call: ``config.fused_variant`` ``"v1"``
+    (:func:`egoflow_warp.kernels.guidance.fused_guidance_kernel`), ``"v2"``
+    (:func:`egoflow_warp.kernels.guidance_v2.fused_guidance_v2_kernel`) or ``"v2r"`` (the same,
+    capped at 128 registers per thread on CUDA); ``block_dim`` overrides
+    :func:`default_block_dim` on CUDA (a tuning knob)."""
 
     def __init__(self, config: GuidanceConfig, *, block_dim: int | None = None, **kw) -> None:
         super().__init__(config, **kw)
@@ -101,27 +117,47 @@ class FusedRunner(_RunnerBase):
         from .kernels.torch_bridge import to_warp, warp_scalar_type
 
         dev = self.history.device
+        self.variant = config.fused_variant
+        if self.variant == "auto":
+            self.variant = "v1" if dev.type == "cuda" else "v2"
         self.block = default_block_dim(self.N, dev) if block_dim is None else int(block_dim)
         if dev.type != "cuda":
             self.block = 1
+        if self.block < 1:
+            raise ValueError(f"block_dim: expected an int >= 1, got {block_dim!r}")
         self.scalar = warp_scalar_type(self.history.dtype)
         self._box_tensors, self.box_arrays = _warp_boxes(self.boxes)
-        T = self.H + self.N
+        B, N, T = self.B, self.N, self.H + self.N
         z = lambda *shape: torch.zeros(*shape, dtype=self.history.dtype, device=dev)
-        self._scratch = (z(self.B, T, 9), z(self.B, self.N, 9), z(self.B, self.N, 3), z(self.B, self.N), z(self.B, self.block, 2))
+        if self.variant == "v1":
+            # X, G, p_ref, d_ref, partial
+            self._scratch = (z(B, T, 9), z(B, N, 9), z(B, N, 3), z(B, N), z(B, self.block, 2))
+        else:
+            from .kernels.guidance_v2 import TERM_CHANNELS
+
+            M = self.box_arrays[0].shape[1]
+            i32 = lambda *shape: torch.zeros(*shape, dtype=torch.int32, device=dev)
+            # X, terms, fstate, cand (partial depends on K: in _launch)
+            self._scratch = (z(B, T, 9), z(B, T, TERM_CHANNELS), z(B, N, 7), i32(B * N, M + 1))
         self.scratch_arrays = [to_warp(t) for t in self._scratch]
-        self._static = [self.history.contiguous(), self.mean.contiguous(), self.std.contiguous()]
-        self.static_arrays = [to_warp(t) for t in self._static]
+        if self.variant == "v1":
+            self._static = [self.history.contiguous(), self.mean.contiguous(), self.std.contiguous()]
+            self.static_arrays = [to_warp(t) for t in self._static] + list(self.box_arrays)
+        else:
+            # v2 takes [mean, std] as one (2, 9) array and the boxes packed (Bb, M, 16): fewer array
+            # arguments, fewer registers
+            self._static = [self.history.contiguous(), torch.stack([self.mean, self.std]).contiguous(),
+                            _packed_boxes(self._box_tensors)]
+            self.static_arrays = [to_warp(t) for t in self._static]
         # persistent input/output buffers: one recorded launch (wp.Launch) per step count K, replayed
         # with a new coefficient each call (a plain wp.launch of a generic kernel costs ~0.25 ms of
         # Python argument inference per call)
-        self._x = z(self.B, self.N, 9)
-        self._v = z(self.B, self.N, 9)
+        self._x = z(B, N, 9)
+        self._v = z(B, N, 9)
         self._io = {}
         self._wp = wp
 
     def _launch(self, K: int):
-        from .kernels import guidance as kg
         from .kernels.torch_bridge import to_warp, warp_device
 
         entry = self._io.get(K)
@@ -129,15 +165,24 @@ class FusedRunner(_RunnerBase):
             wp, S, c = self._wp, self.scalar, self.config
             w_coll, w_rot, w_vel = c.weights
             costs = torch.zeros(self.B, K + 1, dtype=self._x.dtype, device=self._x.device)
+            extra = []  # per-K scratch of v2, kept alive with the launch
             lrs = torch.zeros(max(K, 1), dtype=self._x.dtype, device=self._x.device)
-            inputs = [to_warp(self._x), to_warp(self._v), *self.static_arrays, *self.box_arrays,
-                      to_warp(lrs)[:K] if K else to_warp(lrs)[:0],
-                      S(0.0), S(c.margin), S(w_coll), S(w_rot), S(w_vel), S(1.0 / c.traj_dt), S(c.vel_eps),
-                      S(c.grad_clip or 0.0), S(c.margin + CULL_LOOKAHEAD), self._k_vel(), self.block,
-                      *self.scratch_arrays, to_warp(costs)]
-            cmd = wp.launch_tiled(kg.fused_guidance_kernel, dim=[self.B], inputs=inputs, block_dim=self.block,
+            params = [S(0.0), S(c.margin), S(w_coll), S(w_rot), S(w_vel), S(1.0 / c.traj_dt), S(c.vel_eps),
+                      S(c.grad_clip or 0.0), S(c.margin + CULL_LOOKAHEAD)]
+            if self.variant == "v1":
+                from .kernels.guidance import fused_guidance_kernel as kernel
+            else:
+                from .kernels import guidance_v2 as kv2
+
+                kernel = kv2.fused_guidance_v2r_kernel if self.variant == "v2r" else kv2.fused_guidance_v2_kernel
+                params.append(S(LIST_REACH))
+                extra.append(torch.zeros(self.B, K + 2, self.block, dtype=self._x.dtype, device=self._x.device))
+            inputs = [to_warp(self._x), to_warp(self._v), *self.static_arrays,
+                      to_warp(lrs)[:K] if K else to_warp(lrs)[:0], *params, self._k_vel(), self.block,
+                      *self.scratch_arrays, *[to_warp(t) for t in extra], to_warp(costs)]
+            cmd = wp.launch_tiled(kernel, dim=[self.B], inputs=inputs, block_dim=self.block,
                                   device=warp_device(self._x), record_cmd=True)
-            entry = self._io[K] = dict(cmd=cmd, costs=costs, lrs=lrs, inputs=inputs, key=None)
+            entry = self._io[K] = dict(cmd=cmd, costs=costs, lrs=lrs, inputs=inputs, extra=extra, key=None)
         return entry
 
     def run(self, x_t: torch.Tensor, v: torch.Tensor, coef: float, lrs: Sequence[float]):

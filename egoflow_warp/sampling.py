@@ -25,6 +25,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
+from .scene import Boxes
+
 __all__ = ["SOLVERS", "SampleResult", "integrate", "sample", "repeat_condition", "make_generator"]
 
 SOLVERS = ("euler", "midpoint", "heun")
@@ -55,16 +57,18 @@ def make_generator(seed: int | None = None, generator: torch.Generator | None = 
 
 
 def repeat_condition(cond: Any, num_samples: int) -> Any:
-    """Repeat every tensor of a condition (tensor, mapping, sequence) ``num_samples`` times along
-    dim 0, condition-major (``[c0, c0, ..., c1, c1, ...]``); non-tensors pass through."""
+    """Repeat every tensor of a condition (tensor, mapping, sequence, batched :class:`Boxes`)
+    ``num_samples`` times along dim 0, condition-major (``[c0, c0, ..., c1, c1, ...]``).
+    Unbatched ``Boxes (M,)`` (one scene shared by every sample) and non-tensors pass through."""
     if isinstance(cond, torch.Tensor):
         return cond.repeat_interleave(num_samples, dim=0)
     if isinstance(cond, Mapping):
         return {k: repeat_condition(v, num_samples) for k, v in cond.items()}
     if isinstance(cond, (list, tuple)):
         return type(cond)(repeat_condition(v, num_samples) for v in cond)
-    if hasattr(cond, "repeat_interleave"):  # e.g. Boxes-like containers with that method
-        return cond.repeat_interleave(num_samples)
+    if isinstance(cond, Boxes) and len(cond.batch_shape) > 0:
+        rep = [t.repeat_interleave(num_samples, dim=0) for t in (cond.center, cond.size, cond.rotation, cond.valid)]
+        return Boxes(*rep, validate=False)
     return cond
 
 
@@ -127,7 +131,7 @@ def integrate(
         x = x - dt * v
         if path is not None:
             path.append(x)
-    times = torch.linspace(1.0, 0.0, steps + 1, dtype=x.dtype) if return_intermediates else None
+    times = torch.linspace(1.0, 0.0, steps + 1, dtype=x.dtype, device=x.device) if return_intermediates else None
     return SampleResult(x=x, path=torch.stack(path) if path is not None else None, times=times)
 
 

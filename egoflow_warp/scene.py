@@ -168,6 +168,17 @@ class Boxes:
         local = signs * self.half_extents[..., None, :]  # (..., M, 8, 3)
         return self.center[..., None, :] + local @ self.rotation.transpose(-1, -2)
 
+    def signed_distance(self, points: torch.Tensor) -> torch.Tensor:
+        """Signed distance (metres, negative inside) from ``points (..., P, 3)`` (world) to every box:
+        ``(..., P, M)``, the batch dims of ``points`` and the boxes broadcast. Padding slots are not
+        masked (combine with ``valid``). Inigo Quilez's formula in each box frame, plain torch
+        autograd (the oracle of the Warp kernels, see :mod:`egoflow_warp.reference.costs`).
+        """
+        rel = points[..., :, None, :] - self.center[..., None, :, :]  # (..., P, M, 3) world
+        q = (rel[..., None, :] @ self.rotation[..., None, :, :, :]).squeeze(-2)  # R^T (p - c): box frame
+        w = q.abs() - self.half_extents[..., None, :, :]
+        return torch.linalg.vector_norm(w.clamp_min(0), dim=-1) + w.amax(dim=-1).clamp_max(0)
+
     def to(self, device=None, dtype: torch.dtype | None = None) -> "Boxes":
         """Move/cast (``valid`` stays bool)."""
         kw = {"device": device}
@@ -198,7 +209,10 @@ class Boxes:
         return Boxes(self.center[v], self.size[v], self.rotation[v], self.valid[v], validate=False)
 
     def transform(self, R: torch.Tensor, t: torch.Tensor) -> "Boxes":
-        """Apply the rigid transform ``x -> R x + t`` (``R (3,3)``, ``t (3,)``) to every box."""
+        """Apply the rigid transform ``x -> R x + t`` (``R (3,3)`` a rotation, ``t (3,)`` metres) to every box."""
+        check_tensor("R", R, (3, 3))
+        check_tensor("t", t, (3,))
+        check_same_device(boxes=self.center, R=R, t=t)
         return Boxes(self.center @ R.T + t, self.size, R @ self.rotation, self.valid, validate=False)
 
     def __repr__(self) -> str:

@@ -48,9 +48,10 @@ def ddim_sample(eps_model, x_T: torch.Tensor, alphas_bar: torch.Tensor, *, guida
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the noise (same seed -> same output)")
     ap.add_argument("--test", action="store_true", help="quick run with assertions")
     args = ap.parse_args(argv)
-    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(args.seed)
     boxes, task = kitchen_boxes(), kitchen_task()
     line = straight_line_trajectory(task, 80)  # (T, 9): cuts through two fixtures
     H = 1
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = GuidanceConfig(rotation=False, velocity=False)  # the data prior keeps it smooth
     guidance = Guidance(boxes, cfg, history=history)
-    x_T = torch.randn(S, *target.shape)
+    x_T = torch.randn(S, *target.shape, generator=gen)
     plain = ddim_sample(eps_model, x_T, alphas_bar)
     guided = ddim_sample(eps_model, x_T, alphas_bar, guidance=guidance, scale=0.08)
 
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"DDIM ({T_diff} steps, {S} samples): collision cost unguided {c_plain:.4f} -> guided {c_guided:.4f}")
 
     # ---- 2. plain trajectory optimiser on noisy straight lines (Guidance.project)
-    noisy = target + 0.01 * torch.randn(S, *target.shape)
+    noisy = target + 0.01 * torch.randn(S, *target.shape, generator=gen)
     opt = Guidance(boxes, GuidanceConfig(steps=1500, lr=2.5e-4, w_coll=4.0, vel_eps=4.0, junction=True, grad_clip=10.0,
                                          lr_schedule="cosine"), history=history)
     projected = opt.project(noisy)

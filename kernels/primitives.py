@@ -24,6 +24,7 @@ negative inside. 6D rotations are the first two columns ``a1, a2`` of the object
 
 Signatures are stable (other kernels build on them):
 
+* ``shared_row(rows, b) -> int``
 * ``box_sdf_local(q, half) -> (d, n)``
 * ``box_sdf_world(p, center, rotation, size) -> (d, g)``
 * ``nearest_box(p, centers, rotations, sizes, valid, b, cull) -> (d, g, index)``
@@ -43,6 +44,7 @@ import warp as wp
 
 __all__ = [
     "NORM_EPS",
+    "shared_row",
     "box_sdf_local",
     "box_sdf_world",
     "nearest_box",
@@ -124,6 +126,15 @@ def box_sdf_world(p: Any, center: Any, rotation: Any, size: Any):
 
 
 @wp.func
+def shared_row(rows: wp.array2d(dtype=Any), b: int):
+    """The row of a per-sample ``(Bb, ...)`` array (boxes, object points) that sample ``b`` uses:
+    ``b``, or 0 when ``Bb == 1`` (one set shared by every sample)."""
+    if rows.shape[0] == 1:
+        return 0
+    return b
+
+
+@wp.func
 def nearest_box(
     p: Any,
     centers: wp.array2d(dtype=Any),
@@ -148,9 +159,7 @@ def nearest_box(
     distances agree to the last bits).
     """
     zero = type(p[0])(0.0)
-    bb = b
-    if centers.shape[0] == 1:
-        bb = 0
+    bb = shared_row(centers, b)
     best = type(p[0])(wp.inf)
     best_g = type(p)(zero)
     best_k = int(-1)
@@ -168,6 +177,29 @@ def nearest_box(
                     best = d
                     best_g = g
                     best_k = m
+    return best, best_g, best_k
+
+
+@wp.func
+def _closer_box_below(p: Any, c: Any, rotation: Any, s: Any, m: int, cutoff: Any, best: Any, best_g: Any, best_k: int):
+    """One step of the thresholded arg-min: box ``m`` (``c``, ``rotation``, ``s``) replaces
+    ``(best, best_g, best_k)`` if its SDF at ``p`` is lower. The SDF is only evaluated when the
+    box's bounding sphere reaches within ``min(best, cutoff)`` of ``p``; its radius is ``|s|_1 / 2``,
+    an upper bound of the circumradius ``|s|_2 / 2`` that needs no square root."""
+    reach = wp.min(best, cutoff) + type(best)(0.5) * (s[0] + s[1] + s[2])
+    rel = p - c
+    if reach > type(best)(0.0) and wp.dot(rel, rel) < reach * reach:
+        d, g = box_sdf_world(p, c, rotation, s)
+        if d < best:
+            return d, g, m
+    return best, best_g, best_k
+
+
+@wp.func
+def _only_below(best: Any, best_g: Any, best_k: int, cutoff: Any):
+    """``(best, best_g, best_k)`` if ``best < cutoff``, else the no-box result ``(+inf, 0, -1)``."""
+    if best >= cutoff:
+        return type(best)(wp.inf), type(best_g)(type(best)(0.0)), int(-1)
     return best, best_g, best_k
 
 
@@ -190,31 +222,16 @@ def nearest_box_below(
     hinge value and gradient equal those of :func:`nearest_box`'s result (a skipped box has
     ``d >= cutoff``, where the hinge is 0 and flat). Ties go to the lowest index.
     """
-    zero = type(p[0])(0.0)
-    half = type(p[0])(0.5)
-    bb = b
-    if centers.shape[0] == 1:
-        bb = 0
+    bb = shared_row(centers, b)
     best = type(p[0])(wp.inf)
-    best_g = type(p)(zero)
+    best_g = type(p)(type(p[0])(0.0))
     best_k = int(-1)
     for m in range(centers.shape[1]):
         if valid[bb, m]:
-            c = centers[bb, m]
-            s = sizes[bb, m]
-            # bounding sphere of radius |s|_1 / 2 >= |s|_2 / 2 (no square roots): evaluate the box
-            # only if |p - c| - r < min(best, cutoff)
-            reach = wp.min(best, cutoff) + half * (s[0] + s[1] + s[2])
-            rel = p - c
-            if reach > zero and wp.dot(rel, rel) < reach * reach:
-                d, g = box_sdf_world(p, c, rotations[bb, m], s)
-                if d < best:
-                    best = d
-                    best_g = g
-                    best_k = m
-    if best >= cutoff:
-        return type(p[0])(wp.inf), type(p)(zero), int(-1)
-    return best, best_g, best_k
+            best, best_g, best_k = _closer_box_below(
+                p, centers[bb, m], rotations[bb, m], sizes[bb, m], m, cutoff, best, best_g, best_k
+            )
+    return _only_below(best, best_g, best_k, cutoff)
 
 
 @wp.func
@@ -233,29 +250,16 @@ def nearest_listed_box_below(
     so ties still go to the lowest box index. Same results as :func:`nearest_box_below` whenever
     every box that can be closer than ``cutoff`` is listed.
     """
-    zero = type(p[0])(0.0)
-    half = type(p[0])(0.5)
-    bb = b
-    if centers.shape[0] == 1:
-        bb = 0
+    bb = shared_row(centers, b)
     best = type(p[0])(wp.inf)
-    best_g = type(p)(zero)
+    best_g = type(p)(type(p[0])(0.0))
     best_k = int(-1)
     for j in range(count):
         m = int(candidates[b, j])
-        c = centers[bb, m]
-        s = sizes[bb, m]
-        reach = wp.min(best, cutoff) + half * (s[0] + s[1] + s[2])
-        rel = p - c
-        if reach > zero and wp.dot(rel, rel) < reach * reach:
-            d, g = box_sdf_world(p, c, rotations[bb, m], s)
-            if d < best:
-                best = d
-                best_g = g
-                best_k = m
-    if best >= cutoff:
-        return type(p[0])(wp.inf), type(p)(zero), int(-1)
-    return best, best_g, best_k
+        best, best_g, best_k = _closer_box_below(
+            p, centers[bb, m], rotations[bb, m], sizes[bb, m], m, cutoff, best, best_g, best_k
+        )
+    return _only_below(best, best_g, best_k, cutoff)
 
 
 @wp.func
@@ -272,38 +276,9 @@ def _any_perpendicular(b1: Any):
 
 
 @wp.func
-def rot6d_to_matrix(a1: Any, a2: Any):
-    """6D rotation (columns ``a1``, ``a2``: vec3) -> rotation matrix (mat33) by Gram–Schmidt.
-
-    ``b1 = a1/|a1|``, ``b2 = normalise(a2 - (b1.a2) b1)``, ``b3 = b1 x b2``, ``R = [b1 b2 b3]``
-    (columns). Degenerate input: ``|a1| <= 1e-8`` gives ``b1 = e_x``; a residual ``|u2| <= 1e-8``
-    (``a2`` parallel to ``a1``, or zero) gives ``b2`` = :func:`_any_perpendicular` of ``b1``.
-    """
-    zero = type(a1[0])(0.0)
-    eps = type(a1[0])(NORM_EPS)
-    n1 = wp.length(a1)
-    b1 = type(a1)(type(a1[0])(1.0), zero, zero)
-    if n1 > eps:
-        b1 = a1 / n1
-    u2 = a2 - wp.dot(b1, a2) * b1
-    n2 = wp.length(u2)
-    b2 = type(a1)(zero)
-    if n2 > eps:
-        b2 = u2 / n2
-    else:
-        b2 = _any_perpendicular(b1)
-    return wp.matrix_from_cols(b1, b2, wp.cross(b1, b2))
-
-
-@wp.func
-def rot6d_to_matrix_vjp(a1: Any, a2: Any, gR: Any):
-    """Vector-Jacobian product of :func:`rot6d_to_matrix`: ``gR = dJ/dR`` (mat33) ->
-    ``(dJ/da1, dJ/da2)`` (vec3 each).
-
-    Matches torch autograd of ``geometry.rot6d_to_matrix`` including the degenerate branches: where
-    ``|a1| <= 1e-8`` the gradient into ``a1`` is 0; where ``|u2| <= 1e-8`` the fallback ``b2`` is
-    treated as a constant (no gradient into ``a2``, and none into ``b1`` through ``b2``).
-    """
+def _gram_schmidt(a1: Any, a2: Any):
+    """The Gram–Schmidt steps shared by :func:`rot6d_to_matrix` and its VJP: ``(b1, b2, |a1|, |u2|,
+    b1.a2)`` with ``u2 = a2 - (b1.a2) b1`` and the degenerate fallbacks documented there."""
     zero = type(a1[0])(0.0)
     eps = type(a1[0])(NORM_EPS)
     n1 = wp.length(a1)
@@ -318,6 +293,33 @@ def rot6d_to_matrix_vjp(a1: Any, a2: Any, gR: Any):
         b2 = u2 / n2
     else:
         b2 = _any_perpendicular(b1)
+    return b1, b2, n1, n2, dot12
+
+
+@wp.func
+def rot6d_to_matrix(a1: Any, a2: Any):
+    """6D rotation (columns ``a1``, ``a2``: vec3) -> rotation matrix (mat33) by Gram–Schmidt.
+
+    ``b1 = a1/|a1|``, ``b2 = normalise(a2 - (b1.a2) b1)``, ``b3 = b1 x b2``, ``R = [b1 b2 b3]``
+    (columns). Degenerate input: ``|a1| <= 1e-8`` gives ``b1 = e_x``; a residual ``|u2| <= 1e-8``
+    (``a2`` parallel to ``a1``, or zero) gives ``b2`` = :func:`_any_perpendicular` of ``b1``.
+    """
+    b1, b2, n1, n2, dot12 = _gram_schmidt(a1, a2)
+    return wp.matrix_from_cols(b1, b2, wp.cross(b1, b2))
+
+
+@wp.func
+def rot6d_to_matrix_vjp(a1: Any, a2: Any, gR: Any):
+    """Vector-Jacobian product of :func:`rot6d_to_matrix`: ``gR = dJ/dR`` (mat33) ->
+    ``(dJ/da1, dJ/da2)`` (vec3 each).
+
+    Matches torch autograd of ``geometry.rot6d_to_matrix`` including the degenerate branches: where
+    ``|a1| <= 1e-8`` the gradient into ``a1`` is 0; where ``|u2| <= 1e-8`` the fallback ``b2`` is
+    treated as a constant (no gradient into ``a2``, and none into ``b1`` through ``b2``).
+    """
+    zero = type(a1[0])(0.0)
+    eps = type(a1[0])(NORM_EPS)
+    b1, b2, n1, n2, dot12 = _gram_schmidt(a1, a2)
     g1 = type(a1)(gR[0, 0], gR[1, 0], gR[2, 0])
     g2 = type(a1)(gR[0, 1], gR[1, 1], gR[2, 1])
     g3 = type(a1)(gR[0, 2], gR[1, 2], gR[2, 2])
@@ -374,12 +376,15 @@ def accel_norm(a: Any, eps: Any):
     ``sqrt(||a||^2 + eps^2) - eps`` (``eps > 0``), with its gradient ``(value, d value / da)``.
 
     The paper form's gradient ``a/||a||`` is taken as 0 at exactly ``a = 0`` (a subgradient; never
-    NaN). The smoothed form is differentiable everywhere with gradient ``a / sqrt(||a||^2+eps^2)``.
+    NaN). The smoothed form is differentiable everywhere with gradient ``a / sqrt(||a||^2+eps^2)``;
+    where ``eps^2`` underflows (``eps < ~1e-19`` in float32) and ``a = 0`` that gradient is 0 too.
     """
     zero = type(eps)(0.0)
     if eps > zero:
         r = wp.sqrt(wp.dot(a, a) + eps * eps)
-        return r - eps, a / r
+        if r > zero:
+            return r - eps, a / r
+        return r - eps, type(a)(zero)
     n = wp.length(a)
     if n > zero:
         return n, a / n

@@ -77,7 +77,8 @@ def segment_visibility(
 ) -> np.ndarray:
     """``(R,)`` bool: segment ``origins[r] -> points[r]`` is unobstructed (see the kernel).
 
-    ``origins (R, 3)`` and ``points (R, 3)`` in metres (host arrays; copied to the mesh's device).
+    ``origins (R, 3)`` and ``points (R, 3)`` in metres (host arrays, cast to float32 like the
+    mesh's vertices, then copied to the mesh's device).
     For all pairs of V origins and N points pass ``np.repeat``/``np.tile``-ed arrays.
     """
     origins = np.asarray(origins, dtype=np.float32)

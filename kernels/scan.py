@@ -1,7 +1,8 @@
 """Raw-Warp entry points of the selective scan (wp.arrays in, wp.arrays out; no torch).
 
 ``selective_scan_forward`` / ``selective_scan_backward`` launch the kernels of
-:mod:`.scan_forward` and :mod:`.scan_backward` on the arrays' device and Warp's current stream.
+:mod:`.scan_forward` (or the GPU-oriented ones of :mod:`.scan_gpu`, see :data:`FORWARD_IMPLS`)
+and :mod:`.scan_backward` on the arrays' device and Warp's current stream.
 Semantics (mamba-ssm ``selective_scan_fn``)::
 
     dt = softplus(delta + delta_bias)         (bias / softplus only when given / asked)
@@ -17,12 +18,43 @@ Temporaries come from ``wp.empty`` on the current stream and are released on ret
 
 from __future__ import annotations
 
+import contextlib
+from typing import Iterator
+
 import warp as wp
 
 from .scan_backward import WINDOW, backward_prepare, reduce_over_channels, reduce_over_states, sum_parts, window_carries
 from .scan_forward import STATE_GROUP, chunk_carry_forward, chunk_combine, delta_prepare, scan_finish, scan_output
+from .scan_gpu import (
+    PACK_CHANNELS,
+    PACK_MAX_STATES,
+    lanes_for_states,
+    lanes_forward,
+    packed_forward,
+    swap_last_axes,
+    transpose_2d,
+)
 
-__all__ = ["choose_chunk_len", "default_channel_parts", "selective_scan_forward", "selective_scan_backward", "STATE_GROUP", "WINDOW"]
+__all__ = [
+    "BACKWARD_IMPLS",
+    "FORWARD_IMPLS",
+    "choose_chunk_len",
+    "choose_forward_impl",
+    "default_channel_parts",
+    "selective_scan_forward",
+    "selective_scan_backward",
+    "STATE_GROUP",
+    "WINDOW",
+]
+
+#: forward variants: "chunked" (:mod:`.scan_forward`, CPU and CUDA); "lanes" (:mod:`.scan_gpu`,
+#: one block per (batch, channel) with the states across the block's threads) and "lanes_packed"
+#: (8 channels x 4 lanes per warp, for N <= 32), both written for CUDA
+FORWARD_IMPLS = ("chunked", "lanes", "lanes_packed")
+#: backward variants: "windows" (the checkpointed window kernels of :mod:`.scan_backward`, ``A`` and
+#: ``dA`` read/accumulated as (dim, N)) and "windows_at" (the same kernels with ``A``/``dA`` in a
+#: state-major (N, dim) copy, so a warp's loads of ``A`` and atomic adds to ``dA`` are coalesced)
+BACKWARD_IMPLS = ("windows", "windows_at")
 
 #: shortest time chunk the launcher will use (shorter chunks cost more in carries than they gain)
 MIN_CHUNK = 32
@@ -45,6 +77,30 @@ def choose_chunk_len(batch: int, dim: int, n_state: int, length: int, device) ->
     target = int(getattr(dev, "sm_count", 132) or 132) * THREADS_PER_SM
     n_chunks = max(1, min(-(-target // max(lanes, 1)), length // MIN_CHUNK))
     return max(1, -(-length // n_chunks))
+
+
+def choose_forward_impl(batch: int, dim: int, n_state: int, length: int, device) -> str:
+    """The forward variant used when none is forced: ``"chunked"`` everywhere for now.
+
+    ``"lanes"`` is never chosen automatically on CPU (there it runs as slow cooperative fibers,
+    for testing); on CUDA it stays opt-in until ``egoflow-warp bench scan`` has measured it
+    against ``"chunked"`` on the target GPU.
+    """
+    return "chunked"
+
+
+@contextlib.contextmanager
+def _cpu_blocks(device) -> Iterator[None]:
+    """Let a CPU launch run ``block_dim > 1`` lanes (Warp's cooperative fibers) inside the block."""
+    if not wp.get_device(device).is_cpu:
+        yield
+        return
+    previous = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    try:
+        yield
+    finally:
+        wp.config.enable_cpu_blocks = previous
 
 
 def default_channel_parts(batch: int, dim: int, n_state: int, n_win: int, device) -> int:
@@ -89,17 +145,28 @@ def selective_scan_forward(
     y_pre: wp.array | None = None,
     last_state: wp.array | None = None,
     chunk_len: int | None = None,
+    impl: str | None = None,
 ) -> None:
     """Forward scan into ``y`` (B, L, D).
 
     Optional outputs: ``dt`` (B, L, D) the effective step (kept for the backward), ``y_pre``
     (B, L, D) the output before the ``silu(z)`` gate (needed by the backward when ``z`` is
     given), ``last_state`` (B, D, N) the final ``h``.  ``chunk_len`` forces the time-chunk
-    length (``>= L``: one pass per lane group, no carries); default :func:`choose_chunk_len`.
+    length of the ``"chunked"`` variant (``>= L``: one pass per lane group, no carries); default
+    :func:`choose_chunk_len`.  ``impl`` forces a variant of :data:`FORWARD_IMPLS` (default
+    :func:`choose_forward_impl`); both give the same outputs up to float rounding.
     """
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
+    if impl is None:
+        impl = choose_forward_impl(batch, dim, n_state, length, device)
+    if impl not in FORWARD_IMPLS:
+        raise ValueError(f"impl: expected one of {FORWARD_IMPLS} or None, got {impl!r}")
+    if impl in ("lanes", "lanes_packed"):
+        _lanes_forward(u, delta, A, B, C, y, D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus,
+                       dt=dt, y_pre=y_pre, last_state=last_state, packed=impl == "lanes_packed")
+        return
     if chunk_len is None:
         chunk_len = choose_chunk_len(batch, dim, n_state, length, device)
     chunk_len = max(1, min(int(chunk_len), length))
@@ -137,6 +204,44 @@ def selective_scan_forward(
     wp.launch(scan_finish, dim=(batch, length, dim), inputs=[y_part, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
 
 
+def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, packed) -> None:
+    """The ``"lanes"`` / ``"lanes_packed"`` forwards (:mod:`.scan_gpu`): arguments and outputs as the chunked one."""
+    device, dtype = u.device, u.dtype
+    batch, length, dim = u.shape
+    n_state = A.shape[1]
+    if packed and n_state > PACK_MAX_STATES:
+        raise ValueError(f"n_state: the lanes_packed forward handles N <= {PACK_MAX_STATES}, got {n_state}")
+    lanes = 32 if packed else lanes_for_states(n_state)
+    bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
+    if dt is None:
+        dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
+    wp.launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
+    Bt = wp.empty((batch, length, n_state), dtype=dtype, device=device)
+    Ct = wp.empty((batch, length, n_state), dtype=dtype, device=device)
+    wp.launch(swap_last_axes, dim=(batch, length, n_state), inputs=[B, Bt], device=device)
+    wp.launch(swap_last_axes, dim=(batch, length, n_state), inputs=[C, Ct], device=device)
+    d_arr, has_D = _or_empty(D, 1, dtype, device)
+    z_arr, has_z = _or_empty(z, 3, dtype, device)
+    if has_z and y_pre is None:
+        y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
+    pre = y_pre if has_z else _empty_like_dims(3, dtype, device)
+    last, want_last = _or_empty(last_state, 3, dtype, device)
+    if packed:
+        y_sum = wp.empty((1, batch, length, dim), dtype=dtype, device=device)  # sum_n C h, before D u and the gate
+        with _cpu_blocks(device):
+            wp.launch_tiled(
+                packed_forward, dim=(batch, -(-dim // int(PACK_CHANNELS))), block_dim=lanes,
+                inputs=[u, dt, A, Bt, Ct, y_sum.reshape((batch, length, dim)), last, want_last], device=device,
+            )
+        wp.launch(scan_finish, dim=(batch, length, dim), inputs=[y_sum, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
+        return
+    with _cpu_blocks(device):
+        wp.launch_tiled(
+            lanes_forward, dim=(batch, dim), block_dim=lanes,
+            inputs=[u, dt, A, Bt, Ct, d_arr, has_D, z_arr, has_z, pre, y, last, want_last], device=device,
+        )
+
+
 def selective_scan_backward(
     dy: wp.array,
     u: wp.array,
@@ -161,8 +266,12 @@ def selective_scan_backward(
     delta_softplus: bool = False,
     dlast_state: wp.array | None = None,
     channel_parts: int | None = None,
+    impl: str | None = None,
 ) -> None:
     """Gradients of a loss through :func:`selective_scan_forward`, written into the ``d*`` arrays.
+
+    ``impl`` picks a variant of :data:`BACKWARD_IMPLS` (default ``"windows"``); both give the
+    same gradients up to float rounding (``dA``'s atomic adds are unordered in either).
 
     ``dy`` (B, L, D) is dL/dy (time-major like every sequence here); ``dlast_state`` (B, D, N), if given, dL/d last_state.  ``dt`` and
     ``y_pre`` are the forward's saved outputs (``y_pre`` needed when ``z`` is given).  ``dA``,
@@ -175,6 +284,10 @@ def selective_scan_backward(
     batch, length, dim = u.shape
     n_state = A.shape[1]
     n_win = -(-length // WINDOW)
+    impl = "windows" if impl is None else impl
+    if impl not in BACKWARD_IMPLS:
+        raise ValueError(f"impl: expected one of {BACKWARD_IMPLS} or None, got {impl!r}")
+    a_transposed = int(impl == "windows_at")
     e1 = _empty_like_dims(1, dtype, device)
 
     has_z = int(z is not None)
@@ -192,6 +305,11 @@ def selective_scan_backward(
     del carry_a
 
     dA.zero_()
+    A_used, dA_used = A, dA
+    if a_transposed:
+        A_used = wp.empty((n_state, dim), dtype=dtype, device=device)
+        dA_used = wp.zeros((n_state, dim), dtype=dtype, device=device)
+        wp.launch(transpose_2d, dim=(n_state, dim), inputs=[A, A_used], device=device)
     d_arr, has_D = _or_empty(D, 1, dtype, device)
     dD_arr = dD if has_D else e1
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
@@ -202,8 +320,8 @@ def selective_scan_backward(
         ddelta_bias.zero_()
     wp.launch(
         reduce_over_states, dim=(batch, n_win, dim),
-        inputs=[u, delta, dt, A, B, C, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), g, h_start, q_in,
-                du, ddelta, dA, dD_arr, dbias_arr],
+        inputs=[u, delta, dt, A_used, a_transposed, B, C, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), g,
+                h_start, q_in, du, ddelta, dA_used, dD_arr, dbias_arr],
         device=device,
     )
     if channel_parts is None:
@@ -216,7 +334,9 @@ def selective_scan_backward(
         dC_part = wp.empty((batch, n_state, length, n_parts), dtype=dtype, device=device)
     wp.launch(
         reduce_over_channels, dim=(batch, n_win, n_state, n_parts),
-        inputs=[u, dt, A, B, C, g, h_start, q_in, dB_part, dC_part], device=device,
+        inputs=[u, dt, A_used, a_transposed, B, C, g, h_start, q_in, dB_part, dC_part], device=device,
     )
     if n_parts > 1:
         wp.launch(sum_parts, dim=(batch, n_state, length), inputs=[dB_part, dC_part, dB, dC], device=device)
+    if a_transposed:
+        wp.launch(transpose_2d, dim=(dim, n_state), inputs=[dA_used, dA], device=device)

@@ -126,7 +126,8 @@ def reduce_over_states(
     u: wp.array3d(dtype=Any),  # (B, L, D)
     delta: wp.array3d(dtype=Any),  # (B, L, D) raw delta (for the softplus derivative)
     dt: wp.array3d(dtype=Any),  # (B, L, D) effective step
-    A: wp.array2d(dtype=Any),  # (D, N)
+    A: wp.array2d(dtype=Any),  # (D, N), or (N, D) when a_transposed
+    a_transposed: int,
     Bm: wp.array3d(dtype=Any),  # (B, N, L)
     Cm: wp.array3d(dtype=Any),  # (B, N, L)
     D: wp.array(dtype=Any),  # (D,) or empty
@@ -139,17 +140,20 @@ def reduce_over_states(
     q_in: wp.array4d(dtype=Any),  # (B, nW, N, D) adjoint entering each window from its end
     du: wp.array3d(dtype=Any),  # (B, L, D) out
     ddelta: wp.array3d(dtype=Any),  # (B, L, D) out
-    dA: wp.array2d(dtype=Any),  # (D, N) accumulated (zeroed by the caller)
+    dA: wp.array2d(dtype=Any),  # (D, N), or (N, D) when a_transposed; accumulated (zeroed by the caller)
     dD: wp.array(dtype=Any),  # (D,) accumulated when has_D
     dbias: wp.array(dtype=Any),  # (D,) accumulated when has_bias
 ):
     """One thread per (b, window, d): loop over the states, sums over n in registers.
 
     ``d`` is the fastest thread index so that the ``B``/``C`` loads of a warp are broadcasts.
+    With ``a_transposed`` ``A`` and ``dA`` are state-major ``(N, D)``, so that a warp's reads
+    of ``A`` and atomic adds to ``dA`` for one ``n`` touch 32 consecutive channels (one line)
+    instead of 32 lines ``N`` apart.
     """
     b, j, d = wp.tid()
     L = u.shape[1]
-    N = A.shape[1]
+    N = Bm.shape[1]
     t0 = j * WINDOW
     zero = u.dtype(0.0)
     dtv = wp.vector(dtype=u.dtype, length=WINDOW)
@@ -166,7 +170,11 @@ def reduce_over_states(
             uv[k] = u[b, t, d]
             gv[k] = g[b, t, d]
     for n in range(N):
-        a_n = A[d, n]
+        a_n = zero
+        if a_transposed != 0:
+            a_n = A[n, d]
+        else:
+            a_n = A[d, n]
         h = h_start[b, j, n, d]
         for k in range(WINDOW):
             t = t0 + k
@@ -188,7 +196,10 @@ def reduce_over_states(
                 ddt_acc[k] = ddt_acc[k] + dh * bv * uv[k] + a_n * x
                 dA_acc += dtv[k] * x
                 q = av[k] * dh
-        wp.atomic_add(dA, d, n, dA_acc)
+        if a_transposed != 0:
+            wp.atomic_add(dA, n, d, dA_acc)
+        else:
+            wp.atomic_add(dA, d, n, dA_acc)
     dD_acc = zero
     dbias_acc = zero
     for k in range(WINDOW):
@@ -218,7 +229,8 @@ def reduce_over_states(
 def reduce_over_channels(
     u: wp.array3d(dtype=Any),  # (B, L, D)
     dt: wp.array3d(dtype=Any),  # (B, L, D)
-    A: wp.array2d(dtype=Any),  # (D, N)
+    A: wp.array2d(dtype=Any),  # (D, N), or (N, D) when a_transposed (consecutive channels: one line)
+    a_transposed: int,
     Bm: wp.array3d(dtype=Any),  # (B, N, L)
     Cm: wp.array3d(dtype=Any),  # (B, N, L)
     g: wp.array3d(dtype=Any),  # (B, L, D)
@@ -253,7 +265,11 @@ def reduce_over_channels(
             cv[k] = Cm[b, n, t]
             bv[k] = Bm[b, n, t]
     for d in range(p, n_dim, n_parts):
-        a_n = A[d, n]
+        a_n = u.dtype(0.0)
+        if a_transposed != 0:
+            a_n = A[n, d]
+        else:
+            a_n = A[d, n]
         h = h_start[b, j, n, d]
         for k in range(WINDOW):
             t = t0 + k

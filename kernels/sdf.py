@@ -69,9 +69,7 @@ def box_sdf_backward_kernel(
     k = index[b, i]
     if k < 0:
         return
-    bb = b
-    if centers.shape[0] == 1:
-        bb = 0
+    bb = prim.shared_row(centers, b)
     gd = grad_dist[b, i]
     R = rotations[bb, k]
     rel = points[b, i] - centers[bb, k]

@@ -136,7 +136,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, chunk_size):
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, chunk_size, forward_impl, backward_impl):
         from .scan import selective_scan_forward
 
         u, delta, z = _time_major(u), _time_major(delta), _time_major(z)  # (B, L, D)
@@ -151,10 +151,11 @@ class _SelectiveScanFunction(torch.autograd.Function):
             selective_scan_forward(
                 to_warp(u), to_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),
                 D=_opt_warp(D), z=_opt_warp(z), delta_bias=_opt_warp(delta_bias), delta_softplus=delta_softplus,
-                dt=to_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), chunk_len=chunk_size,
+                dt=to_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), chunk_len=chunk_size, impl=forward_impl,
             )
         ctx.save_for_backward(u, delta, dt, A, B, C, D, z, y_pre, delta_bias)
         ctx.delta_softplus = bool(delta_softplus)
+        ctx.backward_impl = backward_impl
         y = y.transpose(1, 2)  # (B, D, L) view
         return (y, last) if return_last_state else y
 
@@ -176,10 +177,10 @@ class _SelectiveScanFunction(torch.autograd.Function):
                 to_warp(du), to_warp(ddelta), to_warp(dA), to_warp(dB), to_warp(dC),
                 D=_opt_warp(D), dD=_opt_warp(dD), z=_opt_warp(z), y_pre=_opt_warp(y_pre), dz=_opt_warp(dz),
                 delta_bias=_opt_warp(delta_bias), ddelta_bias=_opt_warp(dbias), delta_softplus=ctx.delta_softplus,
-                dlast_state=None if dlast is None else to_warp(dlast.contiguous()),
+                dlast_state=None if dlast is None else to_warp(dlast.contiguous()), impl=ctx.backward_impl,
             )
         dz = None if dz is None else dz.transpose(1, 2)
-        return du.transpose(1, 2), ddelta.transpose(1, 2), dA, dB, dC, dD, dz, dbias, None, None, None
+        return du.transpose(1, 2), ddelta.transpose(1, 2), dA, dB, dC, dD, dz, dbias, None, None, None, None, None
 
 
 def selective_scan(
@@ -195,6 +196,8 @@ def selective_scan(
     return_last_state: bool = False,
     *,
     chunk_size: int | None = None,
+    forward_impl: str | None = None,
+    backward_impl: str | None = None,
     check_finite: bool = True,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Selective scan (Mamba's S6) as Warp kernels, differentiable through torch autograd.
@@ -223,6 +226,14 @@ def selective_scan(
         chunk_size: time-chunk length of the forward (keyword-only); ``>= L`` forces one pass per
             lane group, smaller forces the chunked scan; default chooses by shape and device
             (see :func:`egoflow_warp.kernels.scan.choose_chunk_len`).
+        forward_impl: force a forward variant (keyword-only): ``"chunked"`` (CPU and CUDA) or
+            ``"lanes"`` (one thread block per (batch, channel), the states across its threads,
+            a block reduction per step; written for CUDA, runs on CPU only as slow emulated
+            lanes for testing).  Default: :func:`egoflow_warp.kernels.scan.choose_forward_impl`.
+            The backward is the same for both.
+        backward_impl: force a backward variant (keyword-only): ``"windows"`` (default) or
+            ``"windows_at"`` (the same kernels reading ``A`` / accumulating ``dA`` in a
+            state-major copy, coalesced on GPUs); see :data:`egoflow_warp.kernels.scan.BACKWARD_IMPLS`.
         check_finite: reject NaN/Inf inputs (one host sync); pass False inside tight loops.
 
     Returns:
@@ -239,7 +250,13 @@ def selective_scan(
     _scan_validate(u, delta, A, B, C, D, z, delta_bias, check_finite)
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size!r}")
+    from .scan import BACKWARD_IMPLS, FORWARD_IMPLS
+
+    if forward_impl is not None and forward_impl not in FORWARD_IMPLS:
+        raise ValueError(f"forward_impl: expected one of {FORWARD_IMPLS} or None, got {forward_impl!r}")
+    if backward_impl is not None and backward_impl not in BACKWARD_IMPLS:
+        raise ValueError(f"backward_impl: expected one of {BACKWARD_IMPLS} or None, got {backward_impl!r}")
     init_warp()
     return _SelectiveScanFunction.apply(
-        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), bool(return_last_state), chunk_size
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), bool(return_last_state), chunk_size, forward_impl, backward_impl
     )

@@ -66,6 +66,31 @@ def _accel(traj: wp.array2d(dtype=Any), b: int, k: int, inv_dt: Any):
     return (p2 - p1) * inv_dt - (p1 - p0) * inv_dt
 
 
+@wp.func
+def _probe_distance(
+    q: Any,
+    centers: wp.array2d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    sizes: wp.array2d(dtype=Any),
+    valid: wp.array2d(dtype=wp.bool),
+    candidates: wp.array2d(dtype=wp.int32),
+    n_listed: int,
+    b: int,
+    margin: Any,
+    broad_phase: int,
+):
+    """``(d, dd/dq)`` of a collision probe ``q`` through the selected broad phase (the codes of
+    :data:`BROAD_PHASES`); all three give the same hinge ``max(0, margin - d)`` and gradient."""
+    if broad_phase == 2:
+        d, g, k = prim.nearest_listed_box_below(q, centers, rotations, sizes, candidates, n_listed, b, margin)
+        return d, g
+    if broad_phase == 1:
+        d, g, k = prim.nearest_box_below(q, centers, rotations, sizes, valid, b, margin)
+        return d, g
+    d, g, k = prim.nearest_box(q, centers, rotations, sizes, valid, b, False)
+    return d, g
+
+
 @wp.kernel
 def trajectory_cost_kernel(
     traj: wp.array2d(dtype=Any),
@@ -121,21 +146,10 @@ def trajectory_cost_kernel(
             a2 = wp.vector(x[6], x[7], x[8], dtype=type(margin))
             R = prim.rot6d_to_matrix(a1, a2)
             gR = R * zero
-            bo = b
-            if object_points.shape[0] == 1:
-                bo = 0
+            bo = prim.shared_row(object_points, b)
             for j in range(object_points.shape[1]):
                 o = object_points[bo, j]
-                q = p + R * o
-                d = type(margin)(0.0)
-                g = gp * zero
-                k = int(0)
-                if broad_phase == 2:
-                    d, g, k = prim.nearest_listed_box_below(q, centers, rotations, sizes, candidates, n_listed, b, margin)
-                elif broad_phase == 1:
-                    d, g, k = prim.nearest_box_below(q, centers, rotations, sizes, valid, b, margin)
-                else:
-                    d, g, k = prim.nearest_box(q, centers, rotations, sizes, valid, b, False)
+                d, g = _probe_distance(p + R * o, centers, rotations, sizes, valid, candidates, n_listed, b, margin, broad_phase)
                 h, dh = prim.hinge(margin, d)
                 if h > zero:
                     c += w_coll * h
@@ -144,15 +158,7 @@ def trajectory_cost_kernel(
                     gR += wp.outer(gq, o)
             ga1, ga2 = prim.rot6d_to_matrix_vjp(a1, a2, gR)
         else:
-            d = type(margin)(0.0)
-            g = gp * zero
-            k = int(0)
-            if broad_phase == 2:
-                d, g, k = prim.nearest_listed_box_below(p, centers, rotations, sizes, candidates, n_listed, b, margin)
-            elif broad_phase == 1:
-                d, g, k = prim.nearest_box_below(p, centers, rotations, sizes, valid, b, margin)
-            else:
-                d, g, k = prim.nearest_box(p, centers, rotations, sizes, valid, b, False)
+            d, g = _probe_distance(p, centers, rotations, sizes, valid, candidates, n_listed, b, margin, broad_phase)
             h, dh = prim.hinge(margin, d)
             if h > zero:
                 c += w_coll * h
@@ -235,16 +241,12 @@ def trajectory_candidates_kernel(
     for t in range(start, T):
         radius = wp.max(radius, wp.length(_position(traj[b, t]) - mid))
     if use_object_points:
-        bo = b
-        if object_points.shape[0] == 1:
-            bo = 0
+        bo = prim.shared_row(object_points, b)
         extent = zero
         for j in range(object_points.shape[1]):
             extent = wp.max(extent, wp.length(object_points[bo, j]))
         radius += extent
-    bb = b
-    if centers.shape[0] == 1:
-        bb = 0
+    bb = prim.shared_row(centers, b)
     n = int(0)
     for m in range(centers.shape[1]):
         if valid[bb, m]:

@@ -2,3 +2,5 @@
 
 from .film import FiLM, FiLMMambaLayer
 from .mamba import SCAN_IMPLS, BiMamba, Mamba, MambaConfig, available_scan_impls
+
+__all__ = ["FiLM", "FiLMMambaLayer", "Mamba", "BiMamba", "MambaConfig", "SCAN_IMPLS", "available_scan_impls"]

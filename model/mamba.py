@@ -82,9 +82,9 @@ class MambaConfig:
     def __post_init__(self) -> None:
         for name in ("d_model", "d_state", "d_conv", "expand"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-        if self.dt_rank is not None and (not isinstance(self.dt_rank, int) or self.dt_rank < 1):
+        if self.dt_rank is not None and (isinstance(self.dt_rank, bool) or not isinstance(self.dt_rank, int) or self.dt_rank < 1):
             raise ValueError(f"dt_rank: expected an int >= 1 or None, got {self.dt_rank!r}")
         if not (0 < self.dt_init_floor and 0 < self.dt_min <= self.dt_max):
             raise ValueError(f"dt_min/dt_max/dt_init_floor: expected 0 < dt_min <= dt_max and floor > 0, got {self.dt_min}, {self.dt_max}, {self.dt_init_floor}")

@@ -99,3 +99,17 @@ def test_to_expand_select_compact_transform():
     R, t = rotation_z(0.7, dtype=torch.float64), torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
     moved = b.transform(R, t)
     torch.testing.assert_close(moved.corners(), b.corners() @ R.T + t)
+
+
+def test_signed_distance_hand_computed_and_broadcast():
+    # a unit cube at (0.2, -0.1, 0) turned 0.7 rad about z and a 2 x 1 x 0.5 box at (3, 0, 0)
+    b = Boxes(torch.tensor([[0.2, -0.1, 0.0], [3.0, 0.0, 0.0]], dtype=torch.float64),
+              torch.tensor([[1.0, 1.0, 1.0], [2.0, 1.0, 0.5]], dtype=torch.float64),
+              torch.stack([rotation_z(0.7, dtype=torch.float64), torch.eye(3, dtype=torch.float64)]))
+    pts = torch.tensor([[0.2, -0.1, 0.8], [0.2, -0.1, 0.0], [3.0, 0.0, 0.0], [5.0, 1.5, 0.25]], dtype=torch.float64)
+    d = b.signed_distance(pts)  # (P, M)
+    assert d.shape == (4, 2)
+    torch.testing.assert_close(d[:, 0][:2], torch.tensor([0.3, -0.5], dtype=torch.float64))  # above the top face; centre
+    torch.testing.assert_close(d[2:, 1], torch.tensor([-0.25, 2.0 ** 0.5], dtype=torch.float64))  # inside; off a vertical edge
+    batched = b.expand_batch(3)
+    torch.testing.assert_close(batched.signed_distance(pts.expand(3, 4, 3)), d.expand(3, 4, 2))

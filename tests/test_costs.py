@@ -199,6 +199,18 @@ def test_zero_deltas_and_zero_accelerations_are_finite_and_zero():
                                _grad(lambda x: rc.rotation_cost(x, 0), traj, torch.ones(2, dtype=torch.float64))[1], atol=1e-10, rtol=0)
 
 
+@pytest.mark.parametrize("impl", [wc, rc], ids=["warp", "reference"])
+def test_tiny_vel_eps_gives_a_finite_gradient_at_zero_acceleration(impl):
+    """``vel_eps**2`` underflows in float32: the smoothed norm must not turn into sqrt(0)'s infinite slope."""
+    frame = torch.tensor([0.1, 0.2, 0.3, 1, 0, 0, 0, 1, 0], dtype=torch.float32)
+    traj = frame.expand(2, 10, 9).clone()
+    traj[1, :, :3] = torch.arange(10, dtype=torch.float32)[:, None] * 0.25  # exact constant velocity: a = 0 too
+    for vel_eps in (1e-30, 1e-20):
+        c, g = _grad(lambda x: impl.velocity_cost(x, 0.05, 0, vel_eps=vel_eps), traj, torch.ones(2))
+        assert torch.isfinite(c).all() and torch.isfinite(g).all(), vel_eps
+        assert c.abs().max() < 1e-6 and g.abs().max() < 1e-3
+
+
 def test_empty_and_padded_box_sets():
     traj, boxes, gen = scene(40, B=3, T=12)
     for empty in (Boxes.empty(dtype=torch.float64), Boxes.empty((3,), dtype=torch.float64), Boxes.padding((3, 4), dtype=torch.float64)):
@@ -222,8 +234,9 @@ def test_short_trajectories_have_empty_ranges():
     for T in (1, 2, 3):
         traj = random_traj(2, T, gen)
         for impl in (wc, rc):
-            assert (impl.rotation_cost(traj, 0) == 0).all() if T < 3 else True
-            assert (impl.velocity_cost(traj, 0.05, 0) == 0).all() if T < 3 else True
+            # T = 3 has exactly one rotation pair (k = 1) and one acceleration (k = 0)
+            assert ((impl.rotation_cost(traj, 0) == 0).all()) == (T < 3)
+            assert ((impl.velocity_cost(traj, 0.05, 0) == 0).all()) == (T < 3)
         torch.testing.assert_close(wc.total_cost(traj, boxes), rc.total_cost(traj, boxes), atol=1e-12, rtol=0)
 
 

@@ -92,6 +92,15 @@ def test_unknown_version_and_format_are_refused(written):
     (path / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ValueError, match="not an egoflow_warp.trajectories manifest"):
         read_manifest(path)
+    m["format"] = "egoflow_warp.trajectories"
+    for key, value, match in (("scene_file", None, r"scenes\[0\] has no valid 'scene_file'"),
+                              ("num_episodes", "2", r"scenes\[0\] has no valid 'num_episodes'"),
+                              ("episodes_file", "../../elsewhere.npz", r"scenes\[0\].episodes_file .* outside")):
+        bad = json.loads(json.dumps(m))
+        bad["scenes"][0][key] = value
+        (path / "manifest.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match=r"manifest.json: " + match):
+            read_manifest(path)
 
 
 def test_missing_truncated_and_corrupt_files_are_refused(written, tmp_path):
@@ -153,8 +162,9 @@ def test_episode_validates_its_fields():
     good = _episode(s, 0)
     with pytest.raises(ValueError, match="trajectory"):
         Episode(**{**good.__dict__, "trajectory": torch.zeros(12, 8)})
-    with pytest.raises(ValueError, match="history_length"):
-        Episode(**{**good.__dict__, "history_length": 13})
+    for bad in (13, -1, 2.5, True):
+        with pytest.raises(ValueError, match="history_length"):
+            Episode(**{**good.__dict__, "history_length": bad})
     with pytest.raises(ValueError, match="phase"):
         Episode(**{**good.__dict__, "phase": torch.zeros(11, dtype=torch.uint8)})
     with pytest.raises(ValueError, match="object_size"):

@@ -99,8 +99,13 @@ def test_recording_errors(tmp_path):
     (rec / "dynamic_objects.csv").write_text(text + "111,notanumber,1,2,3,1,0,0,0\n")
     with pytest.raises(ValueError, match=r"dynamic_objects.csv: malformed row"):
         read_recording(rec)
+    good = _write_recording(tmp_path / "b")
     with pytest.raises(ValueError, match="clip_seconds"):
-        read_recording(_write_recording(tmp_path / "b"), clip_seconds=0.0)
+        read_recording(good, clip_seconds=0.0)
+    for kwargs, name in ((dict(fps=float("nan")), "fps"), (dict(min_displacement=-0.1), "min_displacement"),
+                         (dict(history_fraction=1.5), "history_fraction")):
+        with pytest.raises(ValueError, match=f"^{name}: "):
+            read_recording(good, **kwargs)
 
 
 def _clip_tar(path: Path, frames: int = 90, rate: float = 30.0) -> Path:

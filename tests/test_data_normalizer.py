@@ -46,6 +46,12 @@ def test_state_dict_and_files_round_trip(tmp_path):
     (tmp_path / "norm.safetensors.json").write_text(json.dumps({"format": "egoflow_warp.normalizer", "version": 99}))
     with pytest.raises(ValueError, match="version 99"):
         Normalizer.load(tmp_path / "norm.safetensors")
+    (tmp_path / "norm.safetensors.json").write_text("[1, 2]")  # valid JSON, not a sidecar
+    with pytest.raises(ValueError, match="norm.safetensors.json: expected format"):
+        Normalizer.load(tmp_path / "norm.safetensors")
+    for state in ({"mean": n.mean}, {"avg": n.mean, "sd": n.std}, [n.mean, n.std]):
+        with pytest.raises(ValueError, match="^state: expected a dict with 'mean' and 'std'"):
+            Normalizer.from_state_dict(state)
 
 
 def test_bad_input():

@@ -1,5 +1,6 @@
-"""The three guidance backends (fused Warp kernel, Warp tape, torch autograd) compute the same
-thing: fresh random scenes, every option, float32 to 1e-5 and float64 to 1e-10; CUDA when present."""
+"""The three guidance backends (fused Warp kernel, both variants v1/v2, Warp tape, torch autograd)
+compute the same thing: fresh random scenes, every option, float32 to 1e-5 and float64 to 1e-10;
+CUDA when present (every fused variant and the block sizes the benchmark times)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import pytest
 import torch
 
 from egoflow_warp.geometry import axis_angle_to_matrix
-from egoflow_warp.guidance import Guidance, GuidanceConfig, guide_velocity, resolve_backend
+from egoflow_warp.guidance import Guidance, GuidanceConfig, _prepare_inputs, guide_velocity, resolve_backend
+from egoflow_warp.guidance_backends import FusedRunner, TorchRunner
 from egoflow_warp.scene import Boxes
 
 B, H, N, M = 5, 6, 18, 7
@@ -47,13 +49,17 @@ def random_problem(seed: int, dtype=torch.float32, device="cpu", *, shared_boxes
             Affine(cast(norm.mean), cast(norm.std)))
 
 
-def run_all(problem, options, backends=("fused", "tape", "torch"), steps=8, dt=0.05, t=0.6, points=None):
+FUSED = ("fused", "fused:v2", "fused:v2r")  # backend names of run_all: "fused" is variant v1
+
+
+def run_all(problem, options, backends=(*FUSED, "tape", "torch"), steps=8, dt=0.05, t=0.6, points=None):
     x_t, v, boxes, hist, norm = problem
     out = {}
     options = dict(options)
     lr = options.pop("lr", 0.02)
     for backend in backends:
-        cfg = GuidanceConfig(steps=steps, lr=lr, backend=backend, **options)
+        name, _, variant = backend.partition(":")
+        cfg = GuidanceConfig(steps=steps, lr=lr, backend=name, fused_variant=variant or "v1", **options)
         out[backend] = guide_velocity(x_t, v, dt, boxes, cfg, history=hist, normalizer=norm, t=t,
                                       object_points=points, return_costs=True)
     return out
@@ -66,18 +72,19 @@ def test_backends_agree_float32(case):
         out = run_all(problem, CASES[case])
         v_ref, c_ref = out["torch"]
         assert float((c_ref[:, 0] - c_ref[:, -1]).max()) > 0  # guidance did something
-        for backend in ("fused", "tape"):
+        for backend in (*FUSED, "tape"):
             v, c = out[backend]
             torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5, msg=f"{case} {backend} seed {seed}")
             torch.testing.assert_close(c, c_ref, rtol=1e-5, atol=1e-5)
-        # the fused kernel must match the tape path to 1e-5
-        torch.testing.assert_close(out["fused"][0], out["tape"][0], rtol=1e-5, atol=1e-5)
+        # the fused kernels must match the tape path to 1e-5
+        for backend in FUSED:
+            torch.testing.assert_close(out[backend][0], out["tape"][0], rtol=1e-5, atol=1e-5, msg=backend)
 
 
 def test_backends_agree_float64():
     problem = random_problem(2, dtype=torch.float64)
     out = run_all(problem, dict(grad_clip=20.0, junction=True), steps=12)
-    for backend in ("fused", "tape"):
+    for backend in (*FUSED, "tape"):
         torch.testing.assert_close(out[backend][0], out["torch"][0], rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(out[backend][1], out["torch"][1], rtol=1e-10, atol=1e-10)
 
@@ -93,8 +100,10 @@ def test_object_points_tape_matches_torch_and_auto_falls_back_to_tape():
 
 def test_guidance_object_reuses_buffers_across_calls():
     x_t, v, boxes, hist, norm = random_problem(4)
-    for backend in ("fused", "tape"):
-        g = Guidance(boxes, GuidanceConfig(steps=4, lr=0.02, backend=backend), history=hist, normalizer=norm)
+    for backend in (*FUSED, "tape"):
+        name, _, variant = backend.partition(":")
+        g = Guidance(boxes, GuidanceConfig(steps=4, lr=0.02, backend=name, fused_variant=variant or "v1"), history=hist,
+                     normalizer=norm)
         ref = Guidance(boxes, GuidanceConfig(steps=4, lr=0.02, backend="torch"), history=hist, normalizer=norm)
         for dt in (0.05, 0.1):  # a second call with a new coefficient replays the same buffers
             torch.testing.assert_close(g.refine_velocity(x_t, v, dt), ref.refine_velocity(x_t, v, dt), rtol=1e-5, atol=1e-5)
@@ -107,9 +116,10 @@ def test_guidance_object_reuses_buffers_across_calls():
 
 def test_zero_steps_returns_the_input_velocity():
     x_t, v, boxes, hist, norm = random_problem(5)
-    for backend in ("fused", "tape", "torch"):
-        out, costs = guide_velocity(x_t, v, 0.05, boxes, GuidanceConfig(steps=0, backend=backend), history=hist,
-                                    normalizer=norm, return_costs=True)
+    for backend in (*FUSED, "tape", "torch"):
+        name, _, variant = backend.partition(":")
+        cfg = GuidanceConfig(steps=0, backend=name, fused_variant=variant or "v1")
+        out, costs = guide_velocity(x_t, v, 0.05, boxes, cfg, history=hist, normalizer=norm, return_costs=True)
         assert torch.equal(out, v) and costs.shape == (B, 1)
 
 
@@ -118,15 +128,64 @@ def test_zero_steps_returns_the_input_velocity():
 def test_cuda_backends_agree_with_cpu(case):
     """On the GPU: fused (one block per trajectory) and tape (CUDA-graph replay, twice) against the
     torch reference on the GPU and the CPU result."""
-    cpu = run_all(random_problem(6), CASES[case])
+    cpu = run_all(random_problem(6), CASES[case], backends=("torch",))  # no Warp CPU kernels on the GPU machine
     problem = random_problem(6, device="cuda")
     x_t, v, boxes, hist, norm = problem
     gpu = run_all(problem, CASES[case])
-    for backend in ("fused", "tape", "torch"):
+    for backend in (*FUSED, "tape", "torch"):
         torch.testing.assert_close(gpu[backend][0].cpu(), cpu["torch"][0], rtol=1e-4, atol=1e-4, msg=backend)
-    torch.testing.assert_close(gpu["fused"][0], gpu["tape"][0], rtol=1e-5, atol=1e-5)
+    for backend in FUSED:
+        torch.testing.assert_close(gpu[backend][0], gpu["tape"][0], rtol=1e-5, atol=1e-5, msg=backend)
+        torch.testing.assert_close(gpu[backend][1], gpu["torch"][1], rtol=1e-5, atol=1e-5, msg=backend)
     g = Guidance(boxes, GuidanceConfig(steps=8, backend="tape", **{"lr": 0.02, **CASES[case]}), history=hist, normalizer=norm)
     first = g.refine_velocity(x_t, v, 0.05, t=0.6)
     again = g.refine_velocity(x_t, v, 0.05, t=0.6)  # graph replay
     assert torch.equal(first, again)
     torch.testing.assert_close(first, gpu["torch"][0], rtol=1e-5, atol=1e-5)
+
+
+def test_fused_variant_is_validated():
+    with pytest.raises(ValueError, match="fused_variant"):
+        GuidanceConfig(fused_variant="v3")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("variant", ["v1", "v2", "v2r"])
+@pytest.mark.parametrize("block_dim", [8, 64, 128])  # 32: the CUDA benchmark test
+@pytest.mark.parametrize("case", ["paper", "clip+cosine+junction"])
+def test_cuda_fused_block_dims_agree_with_torch(variant, block_dim, case):
+    """Every fused variant at every block size the benchmark may choose (8 < N: frames strided over
+    the threads, and K + 1 > 8 cost sums strided too) against the torch reference on the GPU."""
+    x_t, v, boxes, hist, norm = random_problem(7, device="cuda")
+    options = {"lr": 0.02, **CASES[case]}
+    cfg = GuidanceConfig(steps=10, backend="fused", fused_variant=variant, **options)
+    history, mean, std, boxes, _ = _prepare_inputs(x_t, v, boxes, hist, norm, None)
+    kw = dict(B=x_t.shape[0], N=x_t.shape[1], history=history, mean=mean, std=std, boxes=boxes, object_points=None)
+    lrs = [options["lr"] * (1.0 - 0.05 * k) for k in range(cfg.steps)]
+    fused = FusedRunner(cfg, block_dim=block_dim, **kw)
+    assert fused.block == block_dim and fused.variant == variant
+    v_ref, c_ref = TorchRunner(cfg, **kw).run(x_t, v, 0.05, lrs)
+    for _ in range(2):  # the recorded launch is replayed with the same buffers
+        v_new, costs = fused.run(x_t, v, 0.05, lrs)
+        torch.testing.assert_close(v_new, v_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(costs, c_ref, rtol=1e-5, atol=1e-5)
+    assert float((c_ref[:, 0] - c_ref[:, -1]).max()) > 0
+
+
+def test_v2_candidate_lists_are_rebuilt_when_frames_move_far():
+    """A deliberately large step (frames wander ~1 m, into the reach of boxes that were not on
+    their first candidate lists): v2 must rebuild its per-frame lists and still match v1 (which
+    scans every box; on CPU bitwise) and the torch reference. (Checked to fail when v2 never
+    rebuilds its lists.)"""
+    from egoflow_warp.guidance_backends import LIST_REACH
+
+    x_t, v, boxes, hist, norm = random_problem(8)
+    out = {}
+    for backend, variant in (("fused", "v1"), ("fused", "v2"), ("torch", "v1")):
+        cfg = GuidanceConfig(backend=backend, fused_variant=variant, vel_eps=2.0, lr=0.01)
+        out[backend, variant] = Guidance(boxes, cfg, history=hist, normalizer=norm).project(x_t, 25, return_costs=True)
+    x2, c2 = out["fused", "v2"]
+    assert float(((x2 - x_t)[..., :3] * norm.std[:3]).norm(dim=-1).max()) > 4 * LIST_REACH
+    torch.testing.assert_close(x2, out["fused", "v1"][0], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(c2, out["fused", "v1"][1], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(x2, out["torch", "v1"][0], rtol=1e-5, atol=1e-5)

@@ -115,7 +115,8 @@ def test_film_layer_gradients_reach_conditioning():
 
 @pytest.mark.parametrize(
     "kwargs,name",
-    [({"d_state": 0}, "d_state"), ({"scan_impl": "cuda"}, "scan_impl"), ({"dt_min": 0.5, "dt_max": 0.1}, "dt_min"), ({"dt_rank": 0}, "dt_rank")],
+    [({"d_state": 0}, "d_state"), ({"scan_impl": "cuda"}, "scan_impl"), ({"dt_min": 0.5, "dt_max": 0.1}, "dt_min"), ({"dt_rank": 0}, "dt_rank"),
+     ({"d_state": True}, "d_state"), ({"expand": 2.0}, "expand")],
 )
 def test_bad_config_raises(kwargs, name):
     with pytest.raises(ValueError, match=f"^{name}"):

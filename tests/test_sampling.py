@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from egoflow_warp import Boxes
 from egoflow_warp.sampling import SOLVERS, integrate, repeat_condition, sample
 
 
@@ -82,6 +83,13 @@ def test_intermediates_seed_and_num_samples():
 def test_repeat_condition_is_condition_major():
     c = repeat_condition({"a": torch.tensor([1, 2]), "b": [torch.tensor([[3], [4]])], "s": 5}, 2)
     assert c["a"].tolist() == [1, 1, 2, 2] and c["b"][0].tolist() == [[3], [3], [4], [4]] and c["s"] == 5
+    # per-condition scenes are repeated with their condition; one shared scene is left as it is
+    batched = Boxes.stack([Boxes(torch.zeros(1, 3), torch.ones(1, 3)), Boxes(torch.ones(2, 3), torch.ones(2, 3))])
+    shared = Boxes(torch.zeros(3, 3), torch.ones(3, 3))
+    c = repeat_condition({"boxes": batched, "scene": shared}, 3)
+    assert c["scene"] is shared
+    assert c["boxes"].batch_shape == (6,) and c["boxes"].valid.sum(-1).tolist() == [1, 1, 1, 2, 2, 2]
+    torch.testing.assert_close(c["boxes"].center[3:], batched.center[1:].expand(3, 2, 3))
 
 
 def test_bad_arguments():

@@ -263,6 +263,98 @@ def test_cuda_matches_reference(dtype, shape):
             assert_close(grads[name].double(), r, what=f"d{name} (chunk {chunk})", **tol)
 
 
+# The GPU forwards of kernels/scan_gpu.py.  On CPU their lanes run as Warp's cooperative fibers,
+# so these check the very kernels the GPU runs.  "lanes" (one block per (batch, channel)): N = 40
+# leaves lanes with 2 and with 1 state (32 lanes), N = 300 needs two warps (64 lanes).
+# "lanes_packed" (8 channels x 4 lanes per warp): dim 3 and 11 leave the last block part-empty,
+# N = 32 fills every lane's 8 states.  Each case also runs one backward variant.
+LANES_CASES = [
+    (3, 7, 5, "all", "lanes", "windows"),
+    (3, 33, 40, "z_last", "lanes", "windows_at"),
+    (3, 6, 300, "all", "lanes", "windows_at"),
+    (3, 1, 1, "D_softplus", "lanes", "windows"),
+    (3, 9, 32, "all", "lanes_packed", "windows"),
+    (11, 20, 16, "z_last", "lanes_packed", "windows_at"),
+    (11, 1, 3, "all", "lanes_packed", "windows"),
+]
+
+
+@pytest.mark.parametrize("dim,length,n_state,opt_name,forward_impl,backward_impl", LANES_CASES)
+def test_gpu_forwards_match_reference_float64(dim, length, n_state, opt_name, forward_impl, backward_impl):
+    tensors, kwargs, flags = make_inputs(2, dim, n_state, length, opts=OPTION_SETS[opt_name], seed=length + 3 * n_state + dim)
+    ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
+    out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, forward_impl=forward_impl, backward_impl=backward_impl)
+    what = f"{forward_impl}/{backward_impl}"
+    for i, (o, r) in enumerate(zip(out, ref_out)):
+        assert o.shape == r.shape
+        assert_close(o, r, rtol=1e-10, atol=1e-12, what=f"{what} output {i}")
+    for name, r in ref_grads.items():
+        assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"{what} d{name}")
+
+
+def test_transposed_A_backward_matches_reference_float64():
+    # the "windows_at" backward behind the default chunked forward, with time chunks and several windows
+    tensors, kwargs, flags = make_inputs(2, 5, 17, 70, opts=OPTION_SETS["all"], seed=31)
+    ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
+    out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=20, backward_impl="windows_at")
+    for o, r in zip(out, ref_out):
+        assert_close(o, r, rtol=1e-10, atol=1e-12, what="output")
+    for name, r in ref_grads.items():
+        assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"windows_at d{name}")
+
+
+@pytest.mark.parametrize("forward_impl", ["lanes", "lanes_packed"])
+def test_gpu_forwards_equal_chunked_float32(forward_impl):
+    tensors, kwargs, flags = make_inputs(2, 4, 20, 50, dtype=torch.float32, opts=OPTION_SETS["all"], seed=17)
+    args = [tensors[k] for k in ("u", "delta", "A", "B", "C")]
+    y_chunked, last_chunked = selective_scan(*args, **kwargs, **flags, forward_impl="chunked")
+    y_lanes, last_lanes = selective_scan(*args, **kwargs, **flags, forward_impl=forward_impl)
+    assert y_lanes.dtype == torch.float32
+    torch.testing.assert_close(y_lanes, y_chunked, rtol=1e-5, atol=1e-6)  # summation order differs
+    torch.testing.assert_close(last_lanes, last_chunked, rtol=0, atol=0)  # same per-state recurrence
+
+
+def test_bad_forward_impl_raises():
+    t = _good()
+    with pytest.raises(ValueError, match="^forward_impl"):
+        selective_scan(t["u"], t["delta"], t["A"], t["B"], t["C"], forward_impl="fastest")
+    with pytest.raises(ValueError, match="^backward_impl"):
+        selective_scan(t["u"], t["delta"], t["A"], t["B"], t["C"], backward_impl="lanes")
+    from egoflow_warp.kernels.scan import choose_forward_impl
+    from egoflow_warp.kernels.scan_gpu import lanes_for_states
+
+    assert choose_forward_impl(2, 3, 4, 5, "cpu") == "chunked"  # never the emulated lanes on CPU
+    assert [lanes_for_states(n) for n in (1, 16, 256, 257, 8192)] == [32, 32, 32, 64, 1024]
+    with pytest.raises(ValueError, match="^n_state"):
+        lanes_for_states(8193)
+    wide = make_inputs(1, 2, 33, 4)[0]  # lanes_packed holds at most 4 lanes x 8 states
+    with pytest.raises(ValueError, match="^n_state"):
+        selective_scan(*(wide[k] for k in ("u", "delta", "A", "B", "C")), forward_impl="lanes_packed")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (3, 13, 17, 257), (2, 3, 300, 20), (1, 20, 32, 1500)])
+def test_cuda_gpu_variants_match_reference(dtype, shape):
+    batch, dim, n_state, length = shape
+    tensors, kwargs, flags = make_inputs(batch, dim, n_state, length, dtype=dtype, device="cuda", opts=OPTION_SETS["all"], seed=23)
+    ref_out, ref_grads = run_with_grads(
+        selective_scan_ref, {k: v.double() for k, v in tensors.items()}, {k: v.double() for k, v in kwargs.items()}, flags
+    )
+    tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+    combos = [("lanes", None), ("lanes", "windows_at"), ("chunked", "windows_at")]
+    if n_state <= 32:
+        combos += [("lanes_packed", None)]
+    for forward_impl, backward_impl in combos:
+        what = f"{forward_impl}/{backward_impl}"
+        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, forward_impl=forward_impl, backward_impl=backward_impl)
+        for o, r in zip(out, ref_out):
+            assert o.device.type == "cuda" and o.dtype == dtype
+            assert_close(o.double(), r, what=f"{what} output", **tol)
+        for name, r in ref_grads.items():
+            assert_close(grads[name].double(), r, what=f"{what} d{name}", **tol)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_device_mismatch_raises():
     t = _good()

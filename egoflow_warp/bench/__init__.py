@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+__all__ = ["main", "BENCHMARKS"]
+
 BENCHMARKS = {
     "costs": "total cost + gradient: Warp fused kernel vs torch autograd reference",
     "guidance": "one guided sampling run (20 ODE x 50 inner steps): fused / tape / torch",
@@ -18,10 +20,13 @@ BENCHMARKS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHMARKS:
-        print("usage: egoflow-warp bench <name> [options]\n\nbenchmarks:")
-        for name, help_ in BENCHMARKS.items():
-            print(f"  {name:<9} {help_}")
-        return 0 if (not argv or argv[0] in ("-h", "--help")) else 2
+    usage = "\n".join(["usage: egoflow-warp bench <name> [options]   (egoflow-warp bench <name> --help for its options)",
+                       "", "benchmarks:", *(f"  {name:<9} {help_}" for name, help_ in BENCHMARKS.items())])
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage)
+        return 0
+    if argv[0] not in BENCHMARKS:
+        print(f"egoflow-warp bench: unknown benchmark {argv[0]!r}\n\n{usage}", file=sys.stderr)
+        return 2
     module = importlib.import_module(f"egoflow_warp.bench.{argv[0]}")
     return int(module.main(argv[1:]) or 0)

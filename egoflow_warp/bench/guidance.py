@@ -11,11 +11,14 @@ steps minus 0.254 s without; EgoFlow, CVPR 2026), and two agreement checks with 
 reference: after one guidance step (``step_...``: rounding-level) and at the end of the whole run
 (``final_...``): 1000 fixed-size steps on the paper's non-smooth cost amplify float32 rounding
 differences (the run is chaotic, see ``GuidanceConfig.vel_eps``), so the final difference is
-large for every pair of implementations; on CPU fused and tape are bitwise equal.
+large for every pair of implementations; on CPU fused and tape are bitwise equal. The fused
+backend is timed once per kernel variant (``--fused-variants``, ``GuidanceConfig.fused_variant``:
+rows ``fused`` = v1, ``fused[v2]``, ``fused[v2r]``) and, on CUDA, per ``--block-dims`` entry.
 
     python -m egoflow_warp.bench guidance                   # CPU: B in {1, 16, 64}
     python -m egoflow_warp.bench guidance --device cuda     # GPU: B in {1, 16, 256, 1024}
     python -m egoflow_warp.bench guidance --quick           # seconds-long smoke run (tests)
+    python -m egoflow_warp.bench guidance --device cuda --block-dims 32,64,128 --fused-variants v1,v2,v2r
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import time
 import torch
 
 from ..geometry import matrix_to_rot6d, quaternion_slerp, quaternion_to_matrix, rotation_z, axis_angle_to_matrix
-from ..guidance import Guidance, GuidanceConfig
+from ..guidance import FUSED_VARIANTS, Guidance, GuidanceConfig
 from ..scene import Boxes
 from .common import format_table, machine_info, save_results, time_call
 
@@ -65,10 +68,13 @@ def make_problem(B: int, *, T: int = 80, H: int = 24, M: int = 50, seed: int = 0
     return boxes.to(device=device, dtype=dtype), cast(traj), _AffineNormalizer(cast(mean), cast(std))
 
 
-def _guidance(backend: str, boxes, history, normalizer, like: torch.Tensor, *, steps: int, block_dim: int | None) -> Guidance:
-    """A :class:`Guidance`; for ``block_dim``, its fused runner built with that many threads per
-    trajectory (a tuning knob of the CUDA kernel, not part of the public config)."""
-    guidance = Guidance(boxes, GuidanceConfig(steps=steps, backend=backend), history=history, normalizer=normalizer)
+def _guidance(backend: str, boxes, history, normalizer, like: torch.Tensor, *, steps: int, block_dim: int | None,
+              fused_variant: str = "v1") -> Guidance:
+    """A :class:`Guidance` (fused kernel ``fused_variant``); for ``block_dim``, its fused runner
+    built with that many threads per trajectory (a tuning knob of the CUDA kernel, not part of the
+    public config)."""
+    config = GuidanceConfig(steps=steps, backend=backend, fused_variant=fused_variant)
+    guidance = Guidance(boxes, config, history=history, normalizer=normalizer)
     if block_dim is not None:
         from ..guidance_backends import FusedRunner
 
@@ -80,11 +86,12 @@ def _guidance(backend: str, boxes, history, normalizer, like: torch.Tensor, *, s
 
 
 def _run_factory(backend: str, boxes, traj, normalizer, *, H: int, ode_steps: int, steps: int, seed: int,
-                 block_dim: int | None = None):
+                 block_dim: int | None = None, fused_variant: str = "v1"):
     """A closure running one guided sampling run (fresh noise each call, same seed)."""
     x0 = (traj - normalizer.mean) / normalizer.std  # (B, T, 9) normalised target
     history, target = x0[:, :H], x0[:, H:]
-    guidance = _guidance(backend, boxes, history, normalizer, target, steps=steps, block_dim=block_dim)
+    guidance = _guidance(backend, boxes, history, normalizer, target, steps=steps, block_dim=block_dim,
+                         fused_variant=fused_variant)
     gen = torch.Generator(device=traj.device).manual_seed(seed)
     dt = 1.0 / ode_steps
 
@@ -101,15 +108,23 @@ def _run_factory(backend: str, boxes, traj, normalizer, *, H: int, ode_steps: in
     return run
 
 
-def _first_step(problem, backend: str, H: int, block_dim: int | None = None) -> torch.Tensor:
+def _first_step(problem, backend: str, H: int, block_dim: int | None = None, fused_variant: str = "v1") -> torch.Tensor:
     """The velocity after ONE guidance step at the first ODE state (t = 1, noise): a clean
     correctness check of a backend on the benchmark's own inputs."""
     boxes, traj, norm = problem
     x0 = (traj - norm.mean) / norm.std
     gen = torch.Generator(device=traj.device).manual_seed(1)
     x = torch.randn(x0[:, H:].shape, generator=gen, dtype=traj.dtype, device=traj.device)
-    g = _guidance(backend, boxes, x0[:, :H], norm, x, steps=1, block_dim=block_dim)
+    g = _guidance(backend, boxes, x0[:, :H], norm, x, steps=1, block_dim=block_dim, fused_variant=fused_variant)
     return g.refine_velocity(x, x - x0[:, H:], 0.05, t=1.0)
+
+
+def _row_name(backend: str, block_dim: int | None, fused_variant: str) -> str:
+    """``fused`` / ``fused[block=64]`` (kernel v1), ``fused[v2]`` / ``fused[v2,block=64]`` (and v2r); others as is."""
+    if backend != "fused":
+        return backend
+    tags = ([] if fused_variant == "v1" else [fused_variant]) + ([] if block_dim is None else [f"block={block_dim}"])
+    return "fused" + (f"[{','.join(tags)}]" if tags else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--boxes", type=int, default=50)
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per Warp backend (median, after one warm-up run); torch runs once")
     ap.add_argument("--block-dims", default="", help="CUDA only: also time the fused kernel with these threads per trajectory (e.g. 32,64,128)")
+    ap.add_argument("--fused-variants", default=",".join(v for v in FUSED_VARIANTS if v != "auto"),
+                    help="fused kernels to time side by side (GuidanceConfig.fused_variant): rows 'fused' (v1), "
+                         "'fused[v2]', 'fused[v2r]'; --block-dims rows are made for each")
     ap.add_argument("--quick", action="store_true", help="tiny problem, one repeat: a smoke run for the tests")
     ap.add_argument("--out", default="outputs/bench_guidance.json")
     args = ap.parse_args(argv)
@@ -136,9 +154,20 @@ def main(argv: list[str] | None = None) -> int:
     else:
         batches = [1, 16, 256, 1024] if device.type == "cuda" else [1, 16, 64]
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-    variants = [(b, None) for b in backends]
-    if device.type == "cuda" and args.block_dims:
-        variants += [("fused", int(bd)) for bd in args.block_dims.split(",")]
+    fused_variants = [f.strip() for f in args.fused_variants.split(",") if f.strip()]
+    bad = [f for f in fused_variants if f not in FUSED_VARIANTS]
+    if bad or not fused_variants:
+        raise ValueError(f"--fused-variants: expected a comma-separated subset of {FUSED_VARIANTS}, got {args.fused_variants!r}")
+    block_dims = [int(bd) for bd in args.block_dims.split(",") if bd.strip()] if device.type == "cuda" else []
+    variants = []  # (backend, block_dim, fused_variant)
+    for b in backends:
+        if b == "fused":
+            variants += [("fused", None, fv) for fv in fused_variants]
+            variants += [("fused", bd, fv) for fv in fused_variants for bd in block_dims]
+        else:
+            variants.append((b, None, "v1"))
+    if "fused" not in backends:
+        variants += [("fused", bd, fv) for fv in fused_variants for bd in block_dims]
     evals = args.ode_steps * args.steps
     print(f"guidance benchmark on {device}: {args.ode_steps} ODE x {args.steps} inner steps = {evals} cost-gradient "
           f"evaluations per trajectory, T={args.frames} (H={args.history}), M={args.boxes} boxes per sample")
@@ -148,9 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         problem = (boxes, traj, norm)
         ref_ms = None
         results = {}
-        for backend, bd in variants:
+        for backend, bd, fv in variants:
             run = _run_factory(backend, boxes, traj, norm, H=args.history, ode_steps=args.ode_steps, steps=args.steps, seed=1,
-                               block_dim=bd)
+                               block_dim=bd, fused_variant=fv)
             t0 = time.perf_counter()
             last = {}
             timed = lambda: last.__setitem__("x", run())
@@ -158,25 +187,25 @@ def main(argv: list[str] | None = None) -> int:
                 sec = time_call(timed, device, warmup=0, repeat=1)
             else:
                 sec = time_call(timed, device, warmup=1, repeat=args.repeat)
-            results[(backend, bd)] = last["x"]
-            name = backend if bd is None else f"fused[block={bd}]"
+            results[(backend, bd, fv)] = last["x"]
+            name = _row_name(backend, bd, fv)
             row = {"B": B, "backend": name, "ms_per_batch": sec * 1e3, "ms_per_traj": sec * 1e3 / B,
                    "evals_per_traj": evals, "x_faster_than_paper": PAPER_OVERHEAD_S / (sec / B)}
-            if backend == "torch" and bd is None:
+            if backend == "torch":
                 ref_ms = sec * 1e3
             rows.append(row)
-            print(f"  B={B:<5} {name:<16} {sec * 1e3:10.2f} ms/batch  ({time.perf_counter() - t0:.1f} s wall incl. warm-up)", flush=True)
+            print(f"  B={B:<5} {name:<20} {sec * 1e3:10.2f} ms/batch  ({time.perf_counter() - t0:.1f} s wall incl. warm-up)", flush=True)
         if ref_ms is not None:
-            ref_x = results[("torch", None)]
+            ref_x = results[("torch", None, "v1")]
             ref_step = _first_step(problem, "torch", args.history)
             for row in rows:
                 if row["B"] == B:
                     row["speedup_vs_torch"] = ref_ms / row["ms_per_batch"]
-            for (backend, bd), x in results.items():
+            for (backend, bd, fv), x in results.items():
                 final = float((x - ref_x).abs().max())
-                step = float((_first_step(problem, backend, args.history, bd) - ref_step).abs().max())
+                step = float((_first_step(problem, backend, args.history, bd, fv) - ref_step).abs().max())
                 for row in rows:
-                    if row["B"] == B and row["backend"] == (backend if bd is None else f"fused[block={bd}]"):
+                    if row["B"] == B and row["backend"] == _row_name(backend, bd, fv):
                         row["step_max_abs_diff_vs_torch"] = step
                         row["final_max_abs_diff_vs_torch"] = final
     cols = ["B", "backend", "ms_per_batch", "ms_per_traj", "speedup_vs_torch", "x_faster_than_paper",

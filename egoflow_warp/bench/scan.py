@@ -7,6 +7,12 @@ device-to-device copy), and its ``batch*dim*N*L`` exponentials (twice for forwar
 over the measured ``wp.exp`` throughput.  ``x floor`` = time / max(memory floor, exp floor).
 
     python -m egoflow_warp.bench scan [--device cuda] [--quick] [--shapes 32,1536,256,80;8,1536,16,4096]
+        [--variants lanes] [--chunk-sizes 80,40] [--profile]
+
+Rows: ``warp(auto chunk=..)`` the default, ``warp(chunk=c)`` forced forward chunk lengths,
+``warp(lanes)`` the block-per-channel forward of :mod:`egoflow_warp.kernels.scan_gpu` (same
+backward), ``warp(<forward>/windows_at)`` the backward with state-major ``A``/``dA``,
+``reference``, and ``mamba_ssm`` when importable.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import torch
 
 from .common import format_table, save_results, time_call
 
-__all__ = ["main", "CUDA_SHAPES", "CPU_SHAPES", "QUICK_SHAPES"]
+__all__ = ["main", "bench_shape", "profile_kernels", "CUDA_SHAPES", "CPU_SHAPES", "QUICK_SHAPES"]
 
 #: (batch, dim, N, L): EgoFlow's scale, then long sequences
 CUDA_SHAPES = [(32, 1536, 256, 80), (8, 1536, 16, 1024), (8, 1536, 16, 4096)]
@@ -90,12 +96,30 @@ def measure_exp_rate(device: torch.device, *, threads: int) -> float:
     return threads * EXPS_PER_THREAD / seconds
 
 
+def _warp_options(impl: str) -> dict:
+    """Keyword options of a Warp row name.
+
+    ``"warp"`` -> {}, ``"warp(chunk=40)"`` -> chunk_size, ``"warp(lanes)"`` -> forward_impl,
+    ``"warp(lanes/windows_at)"`` -> forward_impl and backward_impl.
+    """
+    inner = impl[len("warp("):-1] if impl.startswith("warp(") else ""
+    if inner.startswith("chunk="):
+        return {"chunk_size": int(inner.split("=")[1])}
+    if not inner:
+        return {}
+    forward, _, backward = inner.partition("/")
+    options = {"forward_impl": forward}
+    if backward:
+        options["backward_impl"] = backward
+    return options
+
+
 def _scan_fns(impl: str):
     if impl.startswith("warp"):
         from egoflow_warp.kernels import selective_scan
 
-        chunk = int(impl.split("=")[1].rstrip(")")) if "=" in impl else None  # "warp(chunk=40)"
-        return lambda *a, **k: selective_scan(*a, **k, check_finite=False, chunk_size=chunk)
+        options = _warp_options(impl)
+        return lambda *a, **k: selective_scan(*a, **k, check_finite=False, **options)
     if impl == "reference":
         from egoflow_warp.reference import selective_scan_ref
 
@@ -105,8 +129,18 @@ def _scan_fns(impl: str):
     return selective_scan_fn
 
 
-def bench_shape(shape, impl: str, device: torch.device, dtype, *, warmup: int, repeat: int) -> dict:
-    """Median forward and forward+backward seconds of one implementation at one shape."""
+def _runs_at(impl: str, n_state: int) -> bool:
+    """Whether a row applies to a shape (``lanes_packed`` holds N <= PACK_MAX_STATES states)."""
+    from egoflow_warp.kernels.scan_gpu import PACK_MAX_STATES
+
+    return _warp_options(impl).get("forward_impl") != "lanes_packed" or n_state <= PACK_MAX_STATES
+
+
+def bench_shape(shape, impl: str, device: torch.device, dtype, *, warmup: int, repeat: int, profile: bool = False) -> dict:
+    """Median forward and forward+backward milliseconds of one implementation at one shape.
+
+    ``profile`` (CUDA, Warp rows): also print the GPU time of each kernel of one forward+backward.
+    """
     scan = _scan_fns(impl)
     x = _inputs(shape, device, dtype)
     pos = [x[k] for k in ("u", "delta", "A", "B", "C")]
@@ -123,10 +157,36 @@ def bench_shape(shape, impl: str, device: torch.device, dtype, *, warmup: int, r
         y = scan(*leaves[:5], D=leaves[5], z=leaves[6], delta_bias=leaves[7], delta_softplus=True)
         return torch.autograd.grad(y, leaves, dy)
 
-    return {
+    result = {
         "forward_ms": 1e3 * time_call(forward, device, warmup=warmup, repeat=repeat),
         "fwd_bwd_ms": 1e3 * time_call(forward_backward, device, warmup=warmup, repeat=repeat),
     }
+    if profile and device.type == "cuda":
+        print(f"  kernels of one forward+backward, {impl} at {shape}:")
+        try:
+            kernels = profile_kernels(forward_backward)
+        except Exception as err:  # diagnostics only: never lose the timings to a profiler problem
+            print(f"    (torch.profiler failed: {err!r})")
+            kernels = []
+        for name, ms in kernels:
+            print(f"    {ms:9.3f} ms  {name}")
+    return result
+
+
+def profile_kernels(fn, *, top: int = 10) -> list[tuple[str, float]]:
+    """GPU time per kernel name (ms, largest first) of one call of ``fn`` under torch.profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    totals = []
+    for event in prof.key_averages():
+        us = getattr(event, "self_device_time_total", None)
+        us = getattr(event, "self_cuda_time_total", 0.0) if us is None else us
+        if us > 0:
+            totals.append((event.key[:70], us / 1e3))
+    return sorted(totals, key=lambda kv: -kv[1])[:top]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,6 +199,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ref-repeat", type=int, default=3, help="timed calls of the reference (1: also no warm-up call)")
     parser.add_argument("--no-reference", action="store_true", help="skip the (slow) sequential torch reference")
     parser.add_argument("--chunk-sizes", default="", help="also time the Warp scan with these forced forward chunk lengths, e.g. '80,20'")
+    parser.add_argument(
+        "--variants", default=None,
+        help="extra Warp variants 'forward[/backward]' to time, e.g. 'lanes,chunked/windows_at' "
+             "(default on cuda: 'lanes,lanes_packed,chunked/windows_at,lanes/windows_at'; on cpu: none; "
+             "lanes_packed rows only where N <= 32)",
+    )
+    parser.add_argument("--profile", action="store_true", help="cuda: print the per-kernel GPU times of each Warp row")
     parser.add_argument("--quick", action="store_true", help="one tiny shape, one repeat (smoke test)")
     parser.add_argument("--out", default="outputs/bench_scan.json")
     args = parser.parse_args(argv)
@@ -152,7 +219,18 @@ def main(argv: list[str] | None = None) -> int:
         shapes, warmup, repeat = args.shapes or QUICK_SHAPES, 1, 1
     else:
         shapes, warmup, repeat = args.shapes or (CUDA_SHAPES if device.type == "cuda" else CPU_SHAPES), args.warmup, args.repeat
+    from egoflow_warp.kernels.scan import BACKWARD_IMPLS, FORWARD_IMPLS
+
+    default_variants = "lanes,lanes_packed,chunked/windows_at,lanes/windows_at" if device.type == "cuda" else ""
+    variants = [v.strip() for v in (args.variants if args.variants is not None else default_variants).split(",") if v.strip()]
+    for v in variants:
+        forward, _, backward = v.partition("/")
+        if forward not in FORWARD_IMPLS or (backward and backward not in BACKWARD_IMPLS):
+            print(f"--variants: expected 'forward[/backward]' with forward in {FORWARD_IMPLS} and backward in "
+                  f"{BACKWARD_IMPLS}, got {v!r}", file=sys.stderr)
+            return 2
     impls = ["warp"] + [f"warp(chunk={int(c)})" for c in args.chunk_sizes.split(",") if c.strip()]
+    impls += [f"warp({v})" for v in variants]
     impls += [] if args.no_reference else ["reference"]
     if device.type == "cuda":
         from egoflow_warp.model.mamba import available_scan_impls
@@ -174,8 +252,9 @@ def main(argv: list[str] | None = None) -> int:
         floor_fwd = max(fwd_bytes / bandwidth, exps / exp_rate)
         floor_fb = max(fb_bytes / bandwidth, 2 * exps / exp_rate)
         results = {impl: bench_shape(shape, impl, device, dtype, warmup=warmup if impl.startswith("warp") else int(args.ref_repeat > 1),
-                                     repeat=repeat if impl.startswith("warp") else max(1, args.ref_repeat))
-                   for impl in impls}
+                                     repeat=repeat if impl.startswith("warp") else max(1, args.ref_repeat),
+                                     profile=args.profile and impl.startswith("warp"))
+                   for impl in impls if _runs_at(impl, n_state)}
         from egoflow_warp.kernels.scan import choose_chunk_len
 
         auto_chunk = choose_chunk_len(batch, dim, n_state, length, "cpu" if device.type == "cpu" else f"cuda:{device.index or 0}")

@@ -13,6 +13,8 @@ import os
 import sys
 import time
 
+__all__ = ["main"]
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egoflow-warp data", description="synthetic kitchen benchmark and dataset tools")

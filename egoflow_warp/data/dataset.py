@@ -40,13 +40,6 @@ __all__ = ["TrajectoryDataset", "collate", "select_fixtures", "transform_item", 
 CATEGORY_NAMES: tuple[str, ...] = tuple(sorted(CATEGORIES))
 
 
-def _box_surface_distance(points: torch.Tensor, boxes: Boxes) -> torch.Tensor:
-    """``(Q, M)`` signed distance from ``points (Q, 3)`` to each box (negative inside)."""
-    local = torch.einsum("mji,qmj->qmi", boxes.rotation, points[:, None, :] - boxes.center[None])
-    q = local.abs() - boxes.size[None] / 2
-    return q.clamp_min(0).norm(dim=-1) + q.amax(dim=-1).clamp_max(0)
-
-
 def select_fixtures(boxes: Boxes, anchors: torch.Tensor, *, num_fixtures: int = 50, fixture_radius: float = 3.0) -> Boxes:
     """The ``num_fixtures`` boxes nearest to ``anchors (Q, 3)`` as a padded ``Boxes (num_fixtures,)``.
 
@@ -58,7 +51,7 @@ def select_fixtures(boxes: Boxes, anchors: torch.Tensor, *, num_fixtures: int = 
     out = Boxes.padding((num_fixtures,), dtype=anchors.dtype)
     if b.num_boxes == 0:
         return out
-    d = _box_surface_distance(anchors.to(b.dtype), b).amin(dim=0)
+    d = b.signed_distance(anchors.to(b.dtype)).amin(dim=0)  # (M,)
     order = torch.argsort(d, stable=True)
     order = order[d[order] <= fixture_radius][:num_fixtures]
     m = len(order)

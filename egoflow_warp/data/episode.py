@@ -6,6 +6,7 @@ frame is ``[p(3), r6(6)]`` with ``r6`` the first two columns of the object-to-wo
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,8 +80,9 @@ class Episode:
         check_tensor("points", self.points, ("N", 3))
         check_tensor("object_size", self.object_size, (3,))
         check_tensor("phase", self.phase, (T,), dtypes=(torch.uint8, torch.int64, torch.int32))
-        if not 0 <= int(self.history_length) <= T:
-            raise ValueError(f"history_length: expected 0..{T}, got {self.history_length}")
+        H = self.history_length
+        if isinstance(H, bool) or not isinstance(H, numbers.Integral) or not 0 <= H <= T:
+            raise ValueError(f"history_length: expected an int in 0..{T}, got {H!r}")
         if not self.fps > 0:
             raise ValueError(f"fps: expected > 0, got {self.fps}")
         if bool((self.object_size < 0).any()):

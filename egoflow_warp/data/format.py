@@ -208,8 +208,26 @@ def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"{mpath}: unsupported format version {manifest.get('version')!r}; this reader supports version {FORMAT_VERSION}")
     if not isinstance(manifest.get("scenes"), list):
         raise ValueError(f"{mpath}: manifest has no 'scenes' list")
+    for i, entry in enumerate(manifest["scenes"]):
+        _check_entry(mpath, i, entry)
     manifest["_root"] = str(mpath.parent)
     return manifest
+
+
+_ENTRY_KEYS = {"scene_id": str, "split": str, "num_episodes": int, "scene_file": str, "episodes_file": str}
+
+
+def _check_entry(mpath: Path, i: int, entry: object) -> None:
+    """A manifest scene entry has the fields the reader uses, and its files lie inside the dataset."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"{mpath}: scenes[{i}] is not an object")
+    for key, kind in _ENTRY_KEYS.items():
+        if not isinstance(entry.get(key), kind) or isinstance(entry.get(key), bool):
+            raise ValueError(f"{mpath}: scenes[{i}] has no valid {key!r} (expected {kind.__name__}, got {entry.get(key)!r})")
+    for key in ("scene_file", "episodes_file"):
+        rel = Path(entry[key])
+        if rel.is_absolute() or ".." in rel.parts:
+            raise ValueError(f"{mpath}: scenes[{i}].{key} {entry[key]!r} points outside the dataset directory")
 
 
 def _splits(split: str | Sequence[str] | None) -> set[str] | None:

@@ -28,6 +28,7 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
+from ..checks import check_nonnegative, check_positive
 from ..geometry import matrix_to_rot6d, quaternion_slerp, quaternion_to_matrix
 from ..scene import Boxes
 from .episode import PHASE_REST, PHASE_TRANSPORT, Episode
@@ -169,8 +170,10 @@ def read_recording(path: str | os.PathLike, *, fps: float = 20.0, clip_seconds: 
     rec = Path(path)
     if not (rec / "dynamic_objects.csv").exists():
         raise ValueError(f"{rec}: not a HOT3D recording folder (no dynamic_objects.csv)")
-    if fps <= 0 or clip_seconds <= 0 or min_displacement < 0:
-        raise ValueError(f"fps, clip_seconds, min_displacement: expected > 0, > 0, >= 0, got {fps}, {clip_seconds}, {min_displacement}")
+    fps, clip_seconds = check_positive("fps", fps), check_positive("clip_seconds", clip_seconds)
+    min_displacement, max_gap = check_nonnegative("min_displacement", min_displacement), check_nonnegative("max_gap", max_gap)
+    if not 0 <= history_fraction <= 1:
+        raise ValueError(f"history_fraction: expected a number in [0, 1], got {history_fraction!r}")
     try:
         meta = json.loads((rec / "metadata.json").read_text()) if (rec / "metadata.json").exists() else {}
     except json.JSONDecodeError as exc:
@@ -240,6 +243,12 @@ def read_clip_tar(path: str | os.PathLike, *, fps: float = 20.0, source_fps: flo
     ``clip_seconds=None`` makes one episode per moving object spanning the whole clip.
     """
     path = Path(path)
+    fps, source_fps = check_positive("fps", fps), check_positive("source_fps", source_fps)
+    if clip_seconds is not None:
+        clip_seconds = check_positive("clip_seconds", clip_seconds)
+    min_displacement = check_nonnegative("min_displacement", min_displacement)
+    if not 0 <= history_fraction <= 1:
+        raise ValueError(f"history_fraction: expected a number in [0, 1], got {history_fraction!r}")
     _check_tar_complete(path)
     frames: dict[int, dict[str, Any]] = {}
     try:

@@ -18,7 +18,6 @@ WALL_HEIGHT = 2.6
 WALL_THICKNESS = 0.1
 
 
-
 @dataclass
 class Fixture:
     """A box: ``center (3,)``, full ``size (3,)``, rotated by ``yaw`` about +z (room frame)."""
@@ -56,6 +55,9 @@ class Support:
 
 @dataclass
 class Layout:
+    """A room under construction (room frame, metres): its style, interior ``width x depth``,
+    worktop height, and the fixtures and supports added so far."""
+
     style: str
     width: float
     depth: float
@@ -157,19 +159,22 @@ def add_appliance(f: WallFrame, name: str, a: float, b: float, hc: float, rng: n
 
 
 def add_open_shell(f: WallFrame, name: str, kind: str, phrase: str, u0: float, u1: float, depth: float, z0: float, z1: float,
-           boards: list[float], names: list[str], *, top_open_above: bool = False) -> None:
-    """An open-front shelving shell (sides, back, boards at heights ``boards``), supports per board."""
+                   boards: list[float], names: list[str]) -> None:
+    """An open-front shelving shell: two sides, a back and a board at each height of ``boards``.
+
+    Every board but the top one carries a support named ``phrase.format(level=names[k])``, reached
+    from the front, with the free height up to the next board as its clearance (the top board is
+    the shell's lid).
+    """
     t = 0.02
     f.box(f"{name}/side_l", f"{kind}_side", u0, u0 + t, 0.0, depth, z0, z1)
     f.box(f"{name}/side_r", f"{kind}_side", u1 - t, u1, 0.0, depth, z0, z1)
     f.box(f"{name}/back", f"{kind}_back", u0 + t, u1 - t, 0.0, 0.01, z0, z1)
     for k, zb in enumerate(boards):
         f.box(f"{name}/board_{k}", "shelf_board", u0 + t, u1 - t, 0.01, depth, zb, zb + t)
-    for k, zb in enumerate(boards[:-1] if not top_open_above else boards):
-        above = boards[k + 1] if k + 1 < len(boards) else np.inf
-        clear = above - (zb + t)
+    for k, (zb, above) in enumerate(zip(boards[:-1], boards[1:])):
         f.support(f"{name}/level_{k}", phrase.format(level=names[k]), "on" if kind == "shelf" else "into", kind,
-                  u0 + t, u1 - t, 0.01, depth, zb + t, clear, "front" if np.isfinite(clear) else "top", depth)
+                  u0 + t, u1 - t, 0.01, depth, zb + t, above - (zb + t), "front", depth)
 
 
 def add_upper_cabinets(f: WallFrame, name: str, u0: float, u1: float, hc: float, rng: np.random.Generator) -> None:
@@ -192,5 +197,3 @@ def add_upper_cabinets(f: WallFrame, name: str, u0: float, u1: float, hc: float,
                   zb + t, zs - zb - t, "front", depth)
         f.support(f"{name}/bay_{k}/upper", "the top shelf of the upper cabinet", "into", "cabinet", a, b, 0.01, depth,
                   zs + t, zt - t - zs - t, "front", depth)
-
-

@@ -98,7 +98,7 @@ class Normalizer:
     @classmethod
     def from_state_dict(cls, state: dict[str, torch.Tensor]) -> "Normalizer":
         """Inverse of :meth:`state_dict`."""
-        if not isinstance(state, dict) or set(state) < {"mean", "std"}:
+        if not isinstance(state, dict) or not {"mean", "std"} <= set(state):
             raise ValueError(f"state: expected a dict with 'mean' and 'std', got {type(state).__name__} with keys {sorted(state) if isinstance(state, dict) else None}")
         return cls(state["mean"], state["std"])
 
@@ -117,8 +117,9 @@ class Normalizer:
             meta = json.loads(side.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"{side}: cannot read the normalizer sidecar ({exc})") from exc
-        if meta.get("format") != _FORMAT or meta.get("version") != _VERSION:
-            raise ValueError(f"{side}: expected format {_FORMAT!r} version {_VERSION}, got {meta.get('format')!r} version {meta.get('version')!r}")
+        if not isinstance(meta, dict) or meta.get("format") != _FORMAT or meta.get("version") != _VERSION:
+            got = (meta.get("format"), meta.get("version")) if isinstance(meta, dict) else (type(meta).__name__, None)
+            raise ValueError(f"{side}: expected format {_FORMAT!r} version {_VERSION}, got {got[0]!r} version {got[1]!r}")
         try:
             state = st_load(path.read_bytes())
         except Exception as exc:  # safetensors raises its own error types for corrupt headers

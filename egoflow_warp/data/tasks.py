@@ -14,7 +14,7 @@ from .boxcheck import box_separation
 from .kitchen_layout import Layout, Support
 from .objects import CATEGORIES, CategorySpec, sample_size
 
-__all__ = ["Task", "sample_task", "rest_pose", "yaw_matrix", "PROMPT_TEMPLATES"]
+__all__ = ["Task", "sample_task", "rest_pose", "rest_is_clear", "yaw_matrix", "PROMPT_TEMPLATES"]
 
 #: Prompt templates; ``{obj}``, ``{src}``, ``{dst}``, ``{prep}`` (on / into) are filled in.
 PROMPT_TEMPLATES = (
@@ -56,6 +56,10 @@ _REST_PENETRATION = 0.002  # the support may be touched, nothing penetrated by m
 
 @dataclass
 class Task:
+    """One pick-and-place task (room frame, metres, radians): the object (category, mesh id, full
+    ``size (3,)``), its source and target supports with resting centres and yaws, an optional sink
+    to pour over on the way, and the instruction text."""
+
     category: str
     mesh_id: str
     size: np.ndarray
@@ -70,6 +74,7 @@ class Task:
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:
+    """Rotation ``(3, 3)`` about +z by ``yaw`` radians (numpy twin of ``geometry.rotation_z``)."""
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 

@@ -33,6 +33,9 @@ _CARRY_RANGE = (0.95, 1.35)  # m, preferred carrying heights of the object's cen
 
 @dataclass
 class Motion:
+    """A candidate motion in the room frame: per-frame object centres, rotations and phase codes,
+    and the rounded path polyline the centres follow."""
+
     positions: np.ndarray   # (T, 3)
     rotations: np.ndarray   # (T, 3, 3) object-to-room
     phase: np.ndarray       # (T,) uint8

@@ -28,12 +28,7 @@ def _box_sdf(points: torch.Tensor, boxes: Boxes) -> torch.Tensor:
         boxes = Boxes(boxes.center[None], boxes.size[None], boxes.rotation[None], boxes.valid[None], validate=False)
     if boxes.num_boxes == 0:
         return torch.full(points.shape[:2], float("inf"), dtype=points.dtype, device=points.device)
-    rel = points[:, :, None, :] - boxes.center[:, None, :, :]  # (B, P, M, 3) world
-    q = (rel[..., None, :] @ boxes.rotation[:, None]).squeeze(-2)  # R^T (p - c): box frame
-    w = q.abs() - boxes.half_extents[:, None]  # (B, P, M, 3)
-    outside = torch.linalg.vector_norm(w.clamp_min(0), dim=-1)
-    inside = w.amax(dim=-1).clamp_max(0)
-    d = outside + inside  # (B, P, M)
+    d = boxes.signed_distance(points)  # (B, P, M)
     d = torch.where(boxes.valid[:, None, :].expand_as(d), d, torch.full_like(d, float("inf")))
     return d.min(dim=-1).values  # the arg-min box's gradient (torch.min over a dim)
 
@@ -79,13 +74,11 @@ def _velocity(traj: torch.Tensor, dt: float, start: int, junction: bool, vel_eps
     p = traj[..., :3]
     vel = (p[:, 1:] - p[:, :-1]) / dt  # (B, T-1, 3): v_k
     acc = (vel[:, 1:] - vel[:, :-1])[:, k0:T - 2]  # a_k = v_{k+1} - v_k, k = k0..T-3
-    sq = (acc * acc).sum(-1)
-    if vel_eps > 0:
-        norm = torch.sqrt(sq + vel_eps * vel_eps) - vel_eps
-    else:
-        # |a| with gradient 0 at exactly a = 0 (sqrt has an infinite slope there)
-        nz = sq > 0
-        norm = torch.where(nz, torch.sqrt(torch.where(nz, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+    sq = (acc * acc).sum(-1) + vel_eps * vel_eps  # vel_eps = 0: the paper's |a|
+    # sqrt with gradient 0 at exactly 0 (its slope is infinite there): a = 0 with vel_eps = 0, or
+    # with a vel_eps whose square underflows in the trajectory's dtype
+    nz = sq > 0
+    norm = torch.where(nz, torch.sqrt(torch.where(nz, sq, torch.ones_like(sq))), torch.zeros_like(sq)) - vel_eps
     return norm.sum(dim=-1)
 
 
