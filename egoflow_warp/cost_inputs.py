@@ -57,7 +57,7 @@ def check_boxes_for(boxes: object, ref: torch.Tensor, ref_name: str) -> Boxes:
     return boxes
 
 
-def check_object_points(object_points: object, traj: torch.Tensor) -> torch.Tensor | None:
+def check_object_points(object_points: object, traj: torch.Tensor, ref_name: str = "traj") -> torch.Tensor | None:
     """``object_points``: ``None``, or finite ``(K, 3)`` / ``(B, K, 3)`` in the object frame (metres)
     with ``traj``'s dtype and device. Returned as ``(1, K, 3)`` or ``(B, K, 3)``."""
     if object_points is None:
@@ -67,9 +67,9 @@ def check_object_points(object_points: object, traj: torch.Tensor) -> torch.Tens
         object_points = object_points.unsqueeze(0)
     if object_points.dim() != 3 or object_points.shape[-1] != 3 or object_points.shape[0] not in (1, traj.shape[0]):
         raise ValueError(f"object_points: expected shape (K, 3) or ({traj.shape[0]}, K, 3), got {tuple(object_points.shape)}")
-    check_same_device(traj=traj, object_points=object_points)
+    check_same_device(**{ref_name: traj, "object_points": object_points})
     if object_points.dtype != traj.dtype:
-        raise ValueError(f"object_points: dtype {object_points.dtype} differs from traj's {traj.dtype}")
+        raise ValueError(f"object_points: dtype {object_points.dtype} differs from {ref_name}'s {traj.dtype}")
     return object_points
 
 

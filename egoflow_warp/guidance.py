@@ -51,9 +51,10 @@ from typing import Any, Protocol
 import torch
 
 from .checks import check_nonnegative, check_positive, check_same_device, check_tensor
+from .cost_inputs import check_boxes_for, check_object_points
 from .scene import Boxes
 
-__all__ = ["GuidanceConfig", "guide_velocity", "Guidance", "Normalizer", "lr_steps", "TARGETS", "BACKENDS", "LR_SCHEDULES",
+__all__ = ["GuidanceConfig", "guide_velocity", "Guidance", "NormalizerLike", "lr_steps", "TARGETS", "BACKENDS", "LR_SCHEDULES",
            "FUSED_VARIANTS"]
 
 TARGETS = ("next_state", "clean_sample")
@@ -63,7 +64,7 @@ LR_SCHEDULE_OVER = ("inner", "ode")
 FUSED_VARIANTS = ("auto", "v1", "v2", "v2r")
 
 
-class Normalizer(Protocol):
+class NormalizerLike(Protocol):
     """What guidance needs of a normaliser: ``denormalize(x) = x * std + mean`` per coordinate."""
 
     mean: torch.Tensor  # (9,)
@@ -200,12 +201,7 @@ def _prepare_inputs(x_t, v, boxes, history, normalizer, object_points):
             raise ValueError(f"history: expected shape (H, 9) or ({B}, H, 9), got {tuple(history.shape)}")
         if history.dtype != x_t.dtype:
             raise ValueError(f"history: dtype {history.dtype} differs from x_t's {x_t.dtype}")
-    if not isinstance(boxes, Boxes):
-        raise ValueError(f"boxes: expected an egoflow_warp.Boxes, got {type(boxes).__name__}")
-    if tuple(boxes.batch_shape) not in ((), (B,)):
-        raise ValueError(f"boxes: expected batch shape () or ({B},), got {tuple(boxes.batch_shape)}")
-    if boxes.dtype != x_t.dtype:
-        raise ValueError(f"boxes: dtype {boxes.dtype} differs from x_t's {x_t.dtype} (cast with boxes.to(dtype=...))")
+    check_boxes_for(boxes, x_t, "x_t")
     if normalizer is None:
         mean, std = x_t.new_zeros(9), x_t.new_ones(9)
     else:
@@ -214,17 +210,12 @@ def _prepare_inputs(x_t, v, boxes, history, normalizer, object_points):
         check_tensor("normalizer.std", std, (9,))
         if bool((std <= 0).any()):
             raise ValueError("normalizer.std: expected every entry > 0")
-        mean, std = mean.to(x_t.dtype), std.to(x_t.dtype)
         check_same_device(x_t=x_t, **{"normalizer.mean": mean, "normalizer.std": std})
-    if object_points is not None:
-        check_tensor("object_points", object_points, None)
-        if object_points.dim() == 2:
-            object_points = object_points.unsqueeze(0)
-        if object_points.dim() != 3 or object_points.shape[-1] != 3 or object_points.shape[0] not in (1, B):
-            raise ValueError(f"object_points: expected shape (P, 3) or ({B}, P, 3), got {tuple(object_points.shape)}")
-        if object_points.dtype != x_t.dtype:
-            raise ValueError(f"object_points: dtype {object_points.dtype} differs from x_t's {x_t.dtype}")
-    check_same_device(x_t=x_t, v=v, history=history, boxes=boxes.center, object_points=object_points)
+        for name, t in (("normalizer.mean", mean), ("normalizer.std", std)):
+            if t.dtype != x_t.dtype:
+                raise ValueError(f"{name}: dtype {t.dtype} differs from x_t's {x_t.dtype}")
+    object_points = check_object_points(object_points, x_t, "x_t")
+    check_same_device(x_t=x_t, v=v, history=history)
     return history, mean, std, boxes, object_points
 
 
@@ -257,7 +248,7 @@ def guide_velocity(
     config: GuidanceConfig | None = None,
     *,
     history: torch.Tensor | None = None,
-    normalizer: Normalizer | None = None,
+    normalizer: NormalizerLike | None = None,
     object_points: torch.Tensor | None = None,
     t: float | None = None,
     return_costs: bool = False,
@@ -311,7 +302,7 @@ class Guidance:
         config: GuidanceConfig | None = None,
         *,
         history: torch.Tensor | None = None,
-        normalizer: Normalizer | None = None,
+        normalizer: NormalizerLike | None = None,
         object_points: torch.Tensor | None = None,
     ) -> None:
         if config is None:
