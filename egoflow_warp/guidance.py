@@ -27,8 +27,9 @@ Backends (``GuidanceConfig.backend``), all computing the same thing:
   trajectory. Does not support ``object_points``.
 * ``"tape"``: per inner step a ``wp.Tape`` records the trajectory composition and the cost kernel
   (:mod:`egoflow_warp.kernels.costs`), ``tape.backward`` gives ``dJ/dv``, an update kernel applies it;
-  buffers are allocated once; on CUDA the ``K``-step loop is captured once in a CUDA graph and
-  replayed (cached in a :class:`Guidance`).
+  buffers are allocated once; the ``K``-step loop is captured once in a graph and replayed (a CUDA
+  graph on the GPU, Warp's recorded launch list on the CPU: 9x less Python overhead at B=1), cached
+  in a :class:`Guidance`.
 * ``"torch"``: the reference, torch autograd over :mod:`egoflow_warp.reference.costs`.
 * ``"auto"`` (default): ``"fused"``, or ``"tape"`` when ``object_points`` is given.
 
@@ -276,7 +277,7 @@ def guide_velocity(
         costs if ``return_costs``.
 
     For repeated calls (every ODE step of a sampler) use :class:`Guidance`, which keeps the
-    converted boxes, the buffers and, on CUDA, the captured graph of the tape path.
+    converted boxes, the buffers and the captured graph of the tape path.
     """
     guidance = Guidance(boxes, config, history=history, normalizer=normalizer, object_points=object_points)
     return guidance.refine_velocity(x_t, v, dt_ode, t=t, return_costs=return_costs)

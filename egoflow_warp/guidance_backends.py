@@ -209,8 +209,9 @@ class TapeRunner(_RunnerBase):
     :func:`egoflow_warp.kernels.costs.trajectory_cost`, ``tape.backward``, the update kernel.
 
     All buffers are allocated here, once; a call copies ``x_t`` and ``v`` in and runs the K steps
-    (on CUDA: replays a CUDA graph of all K steps, captured on first use for a given step count;
-    ``coef`` and the step sizes live in device arrays, so one graph serves every ODE step).
+    by replaying a graph of all K steps, captured on first use for a given step count (a CUDA graph
+    on the GPU, Warp's CPU graph of recorded launches on the CPU); ``coef`` and the step sizes live
+    in device arrays, so one graph serves every ODE step.
     """
 
     def __init__(self, config: GuidanceConfig, **kw) -> None:
@@ -296,7 +297,7 @@ class TapeRunner(_RunnerBase):
         self.tape.reset()
 
     def _load_modules(self) -> None:
-        """Build/load every module the K-step loop launches before a CUDA graph capture (loading
+        """Build/load every module the K-step loop launches before a graph capture (loading
         inside a capture is not allowed on every driver), and only those."""
         from .kernels import guidance as kg
         from .kernels import trajectory_cost as tc
@@ -307,13 +308,17 @@ class TapeRunner(_RunnerBase):
             self._wp.load_module(kernel.module, device=dev)
 
     def _capture(self, K: int, device: str):
-        """Record the K-step loop as a CUDA graph.
+        """Record the K-step loop as a graph (CUDA graph, or Warp's CPU launch recording).
 
         CUDA cannot capture on the legacy default stream, which is torch's current stream unless the
         caller set another, so the capture runs on a private stream; the graph is replayed on the
         caller's stream.
         """
         wp = self._wp
+        if device == "cpu":
+            with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+                self._steps(K)
+            return capture.graph
         stream = wp.Stream(device)
         with wp.ScopedStream(stream), wp.ScopedCapture(device=device, stream=stream, force_module_load=False) as capture:
             self._steps(K)
@@ -331,13 +336,9 @@ class TapeRunner(_RunnerBase):
         if K:
             self._lrs_t[:K].copy_(torch.tensor(lrs, dtype=self._lrs_t.dtype))
         with launch_stream(x_t):
-            if self.device.type == "cuda":
-                key = K
-                graph = self._graphs.get(key)
-                if graph is None:
-                    self._load_modules()
-                    graph = self._graphs[key] = self._capture(K, warp_device(x_t))
-                wp.capture_launch(graph)
-            else:
-                self._steps(K)
+            graph = self._graphs.get(K)
+            if graph is None:
+                self._load_modules()
+                graph = self._graphs[K] = self._capture(K, warp_device(x_t))
+            wp.capture_launch(graph)
         return t["v"].clone(), self._costs.clone()

@@ -189,3 +189,18 @@ def test_v2_candidate_lists_are_rebuilt_when_frames_move_far():
     torch.testing.assert_close(x2, out["fused", "v1"][0], rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(c2, out["fused", "v1"][1], rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(x2, out["torch", "v1"][0], rtol=1e-5, atol=1e-5)
+
+
+def test_tape_graph_replay_with_new_inputs_matches_fused():
+    """The tape path captures its K-step loop once (a CPU or CUDA graph) and replays it: every later
+    call with new x_t / v must still give the fused kernel's result, not the captured call's."""
+    x_t, v, boxes, hist, norm = random_problem(11)
+    config = dict(steps=6, lr=0.02)
+    tape = Guidance(boxes, GuidanceConfig(backend="tape", **config), history=hist, normalizer=norm)
+    fused = Guidance(boxes, GuidanceConfig(backend="fused", **config), history=hist, normalizer=norm)
+    g = torch.Generator().manual_seed(5)
+    for call in range(3):
+        x_new = x_t + 0.1 * call * torch.randn(x_t.shape, generator=g)
+        v_new = v + 0.1 * call * torch.randn(v.shape, generator=g)
+        torch.testing.assert_close(tape.refine_velocity(x_new, v_new, 0.05), fused.refine_velocity(x_new, v_new, 0.05),
+                                   atol=1e-5, rtol=0)
