@@ -244,23 +244,32 @@ def test_raw_warp_entry_point_matches_torch_path():
     assert choose_chunk_len(2, 3, 18, 20, "cpu") == 20  # CPU: one pass per lane group
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (2, 4, 16, 2048), (3, 5, 17, 257), (2, 80, 20, 100)])
-def test_cuda_matches_reference(dtype, shape):
+def _check_cuda_against_reference(shape, dtype, seed, runs):
+    """Outputs and every input gradient of ``selective_scan(**options)`` on CUDA, for each
+    ``(label, options)`` of ``runs``, against the float64 torch reference."""
     batch, dim, n_state, length = shape
-    tensors, kwargs, flags = make_inputs(batch, dim, n_state, length, dtype=dtype, device="cuda", opts=OPTION_SETS["all"], seed=21)
+    tensors, kwargs, flags = make_inputs(batch, dim, n_state, length, dtype=dtype, device="cuda", opts=OPTION_SETS["all"], seed=seed)
     ref_out, ref_grads = run_with_grads(
         selective_scan_ref, {k: v.double() for k, v in tensors.items()}, {k: v.double() for k, v in kwargs.items()}, flags
     )
     tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
-    for chunk in (None, length, 32):  # automatic choice, one pass per lane group, chunked
-        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk)
+    for label, options in runs:
+        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, **options)
         for o, r in zip(out, ref_out):
             assert o.device.type == "cuda" and o.dtype == dtype
-            assert_close(o.double(), r, what=f"output (chunk {chunk})", **tol)
+            assert_close(o.double(), r, what=f"{label} output", **tol)
         for name, r in ref_grads.items():
-            assert_close(grads[name].double(), r, what=f"d{name} (chunk {chunk})", **tol)
+            assert_close(grads[name].double(), r, what=f"{label} d{name}", **tol)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (2, 4, 16, 2048), (3, 5, 17, 257), (2, 80, 20, 100)])
+def test_cuda_matches_reference(dtype, shape):
+    length = shape[3]
+    # automatic choice, one pass per lane group, chunked
+    runs = [(f"chunk {chunk}", dict(chunk_size=chunk)) for chunk in (None, length, 32)]
+    _check_cuda_against_reference(shape, dtype, 21, runs)
 
 
 # The GPU forwards of kernels/scan_gpu.py.  On CPU their lanes run as Warp's cooperative fibers,
@@ -336,24 +345,11 @@ def test_bad_forward_impl_raises():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (3, 13, 17, 257), (2, 3, 300, 20), (1, 20, 32, 1500)])
 def test_cuda_gpu_variants_match_reference(dtype, shape):
-    batch, dim, n_state, length = shape
-    tensors, kwargs, flags = make_inputs(batch, dim, n_state, length, dtype=dtype, device="cuda", opts=OPTION_SETS["all"], seed=23)
-    ref_out, ref_grads = run_with_grads(
-        selective_scan_ref, {k: v.double() for k, v in tensors.items()}, {k: v.double() for k, v in kwargs.items()}, flags
-    )
-    tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
     combos = [("lanes", None), ("lanes", "windows_at"), ("chunked", "windows_at")]
-    if n_state <= 32:
+    if shape[2] <= 32:
         combos += [("lanes_packed", None)]
-    for forward_impl, backward_impl in combos:
-        what = f"{forward_impl}/{backward_impl}"
-        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, forward_impl=forward_impl, backward_impl=backward_impl)
-        for o, r in zip(out, ref_out):
-            assert o.device.type == "cuda" and o.dtype == dtype
-            assert_close(o.double(), r, what=f"{what} output", **tol)
-        for name, r in ref_grads.items():
-            assert_close(grads[name].double(), r, what=f"{what} d{name}", **tol)
-
+    runs = [(f"{f}/{b}", dict(forward_impl=f, backward_impl=b)) for f, b in combos]
+    _check_cuda_against_reference(shape, dtype, 23, runs)
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_device_mismatch_raises():
