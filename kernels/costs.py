@@ -28,21 +28,11 @@ import warp as wp
 
 from . import primitives as prim
 from .sdf import KERNELS as _SDF_KERNELS
+from .tape_utils import active_tape
 from .trajectory_cost import BROAD_PHASES
 from .trajectory_cost import KERNELS as _TRAJECTORY_KERNELS
 
 __all__ = ["box_sdf", "trajectory_cost", "active_tape", "BROAD_PHASES"]
-
-
-def active_tape(tape: "wp.Tape | None" = None) -> "wp.Tape | None":
-    """``tape`` if given, else the tape of an enclosing ``with wp.Tape():`` block, else ``None``."""
-    if tape is not None:
-        return tape
-    for mod in (getattr(getattr(wp, "_src", None), "context", None), getattr(wp, "context", None)):
-        runtime = getattr(mod, "runtime", None)
-        if runtime is not None and hasattr(runtime, "tape"):
-            return runtime.tape
-    return None
 
 
 def _vec3_of(scalar):

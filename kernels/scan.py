@@ -34,6 +34,7 @@ from .scan_gpu import (
     swap_last_axes,
     transpose_2d,
 )
+from .tape_utils import accumulate_into, active_tape
 
 __all__ = [
     "BACKWARD_IMPLS",
@@ -60,6 +61,16 @@ BACKWARD_IMPLS = ("windows", "windows_at")
 MIN_CHUNK = 32
 #: resident threads per SM assumed when sizing the grid (Hopper/Ampere: 2048)
 THREADS_PER_SM = 2048
+
+
+def _launch(kernel, **kwargs) -> None:
+    """``wp.launch`` never recorded on a tape: these kernels' adjoints are the explicit backward
+    (:func:`selective_scan_forward` records that one itself when a tape is active)."""
+    wp.launch(kernel, record_tape=False, **kwargs)
+
+
+def _launch_tiled(kernel, **kwargs) -> None:
+    wp.launch_tiled(kernel, record_tape=False, **kwargs)
 
 
 def choose_chunk_len(batch: int, dim: int, n_state: int, length: int, device) -> int:
@@ -146,6 +157,8 @@ def selective_scan_forward(
     last_state: wp.array | None = None,
     chunk_len: int | None = None,
     impl: str | None = None,
+    backward_impl: str | None = None,
+    tape: wp.Tape | None = None,
 ) -> None:
     """Forward scan into ``y`` (B, L, D).
 
@@ -155,7 +168,54 @@ def selective_scan_forward(
     length of the ``"chunked"`` variant (``>= L``: one pass per lane group, no carries); default
     :func:`choose_chunk_len`.  ``impl`` forces a variant of :data:`FORWARD_IMPLS` (default
     :func:`choose_forward_impl`); both give the same outputs up to float rounding.
+
+    Tape: when a ``wp.Tape`` is active (``with wp.Tape() as tape:`` or ``tape=``) and an input
+    has ``requires_grad``, the call records :func:`selective_scan_backward` (variant
+    ``backward_impl``) on it: ``tape.backward(...)`` then reads ``y.grad`` (and
+    ``last_state.grad`` when ``last_state`` requires grad) and *adds* dL/d input into the
+    ``.grad`` of every input array that requires grad.  ``y`` (or ``last_state``) must then be
+    allocated with ``requires_grad=True``; ``dt``/``y_pre`` are allocated here when not given and
+    kept alive by the tape.
     """
+    device, dtype = u.device, u.dtype
+    batch, length, dim = u.shape
+    taped = {name: a for name, a in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z),
+                                     ("delta_bias", delta_bias)) if a is not None and a.requires_grad}
+    tape = active_tape(tape) if taped else None
+    if tape is not None:
+        if not (y.requires_grad or (last_state is not None and last_state.requires_grad)):
+            raise ValueError("y: allocate it (or last_state) with requires_grad=True to record selective_scan_forward on a tape")
+        if backward_impl is not None and backward_impl not in BACKWARD_IMPLS:
+            raise ValueError(f"backward_impl: expected one of {BACKWARD_IMPLS} or None, got {backward_impl!r}")
+        if dt is None:
+            dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
+        if z is not None and y_pre is None:
+            y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
+    _forward(u, delta, A, B, C, y, D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus, dt=dt,
+             y_pre=y_pre, last_state=last_state, chunk_len=chunk_len, impl=impl)
+    if tape is None:
+        return
+
+    def backward() -> None:
+        grads = {name: wp.empty(a.shape, dtype=dtype, device=device) for name, a in
+                 (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z), ("delta_bias", delta_bias))
+                 if a is not None}
+        dy = y.grad if y.requires_grad else wp.zeros(y.shape, dtype=dtype, device=device)
+        dlast = last_state.grad if last_state is not None and last_state.requires_grad else None
+        selective_scan_backward(
+            dy, u, delta, dt, A, B, C, grads["u"], grads["delta"], grads["A"], grads["B"], grads["C"],
+            D=D, dD=grads.get("D"), z=z, y_pre=y_pre, dz=grads.get("z"), delta_bias=delta_bias,
+            ddelta_bias=grads.get("delta_bias"), delta_softplus=delta_softplus, dlast_state=dlast, impl=backward_impl,
+        )
+        for name, a in taped.items():
+            accumulate_into(a.grad, grads[name])
+
+    outputs = [a for a in (y, last_state) if a is not None and a.requires_grad]
+    tape.record_func(backward=backward, arrays=list(taped.values()) + outputs)
+
+
+def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, chunk_len, impl) -> None:
+    """The launches of :func:`selective_scan_forward` (arguments as there; nothing taped)."""
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
@@ -176,15 +236,15 @@ def selective_scan_forward(
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
     if dt is None:
         dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
-    wp.launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
+    _launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
 
     empty4 = _empty_like_dims(4, dtype, device)
     start, has_start = empty4, 0
     if n_chunks > 1:
         carry_a = wp.empty((batch, n_chunks, n_state, dim), dtype=dtype, device=device)
         start = wp.empty((batch, n_chunks, n_state, dim), dtype=dtype, device=device)
-        wp.launch(chunk_carry_forward, dim=(batch, n_chunks - 1, n_state, dim), inputs=[u, dt, A, B, chunk_len, carry_a, start], device=device)
-        wp.launch(
+        _launch(chunk_carry_forward, dim=(batch, n_chunks - 1, n_state, dim), inputs=[u, dt, A, B, chunk_len, carry_a, start], device=device)
+        _launch(
             chunk_combine, dim=(batch, n_state, dim),
             inputs=[carry_a, start, 1, empty4, 0, _empty_like_dims(3, dtype, device), 0], device=device,
         )
@@ -192,7 +252,7 @@ def selective_scan_forward(
 
     y_part = wp.empty((n_groups, batch, length, dim), dtype=dtype, device=device)
     last, want_last = _or_empty(last_state, 3, dtype, device)
-    wp.launch(
+    _launch(
         scan_output, dim=(batch, n_groups, n_chunks, dim),
         inputs=[u, dt, A, B, C, chunk_len, start, has_start, y_part, last, want_last], device=device,
     )
@@ -201,7 +261,7 @@ def selective_scan_forward(
     if has_z and y_pre is None:
         y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
     pre = y_pre if has_z else _empty_like_dims(3, dtype, device)
-    wp.launch(scan_finish, dim=(batch, length, dim), inputs=[y_part, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
+    _launch(scan_finish, dim=(batch, length, dim), inputs=[y_part, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
 
 
 def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, packed) -> None:
@@ -215,11 +275,11 @@ def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
     if dt is None:
         dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
-    wp.launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
+    _launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, int(bool(delta_softplus)), dt], device=device)
     Bt = wp.empty((batch, length, n_state), dtype=dtype, device=device)
     Ct = wp.empty((batch, length, n_state), dtype=dtype, device=device)
-    wp.launch(swap_last_axes, dim=(batch, length, n_state), inputs=[B, Bt], device=device)
-    wp.launch(swap_last_axes, dim=(batch, length, n_state), inputs=[C, Ct], device=device)
+    _launch(swap_last_axes, dim=(batch, length, n_state), inputs=[B, Bt], device=device)
+    _launch(swap_last_axes, dim=(batch, length, n_state), inputs=[C, Ct], device=device)
     d_arr, has_D = _or_empty(D, 1, dtype, device)
     z_arr, has_z = _or_empty(z, 3, dtype, device)
     if has_z and y_pre is None:
@@ -229,14 +289,14 @@ def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt
     if packed:
         y_sum = wp.empty((1, batch, length, dim), dtype=dtype, device=device)  # sum_n C h, before D u and the gate
         with _cpu_blocks(device):
-            wp.launch_tiled(
+            _launch_tiled(
                 packed_forward, dim=(batch, -(-dim // int(PACK_CHANNELS))), block_dim=lanes,
                 inputs=[u, dt, A, Bt, Ct, y_sum.reshape((batch, length, dim)), last, want_last], device=device,
             )
-        wp.launch(scan_finish, dim=(batch, length, dim), inputs=[y_sum, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
+        _launch(scan_finish, dim=(batch, length, dim), inputs=[y_sum, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
         return
     with _cpu_blocks(device):
-        wp.launch_tiled(
+        _launch_tiled(
             lanes_forward, dim=(batch, dim), block_dim=lanes,
             inputs=[u, dt, A, Bt, Ct, d_arr, has_D, z_arr, has_z, pre, y, last, want_last], device=device,
         )
@@ -293,15 +353,15 @@ def selective_scan_backward(
     has_z = int(z is not None)
     g = wp.empty((batch, length, dim), dtype=dtype, device=device) if has_z else dy
     if has_z:
-        wp.launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
+        _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
 
     carry_a = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
     h_start = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
     q_in = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
     n_groups = -(-n_state // STATE_GROUP)
-    wp.launch(window_carries, dim=(batch, n_groups, n_win, dim), inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in], device=device)
+    _launch(window_carries, dim=(batch, n_groups, n_win, dim), inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in], device=device)
     q_end, has_q_end = _or_empty(dlast_state, 3, dtype, device)
-    wp.launch(chunk_combine, dim=(batch, n_state, dim), inputs=[carry_a, h_start, 1, q_in, 1, q_end, has_q_end], device=device)
+    _launch(chunk_combine, dim=(batch, n_state, dim), inputs=[carry_a, h_start, 1, q_in, 1, q_end, has_q_end], device=device)
     del carry_a
 
     dA.zero_()
@@ -309,7 +369,7 @@ def selective_scan_backward(
     if a_transposed:
         A_used = wp.empty((n_state, dim), dtype=dtype, device=device)
         dA_used = wp.zeros((n_state, dim), dtype=dtype, device=device)
-        wp.launch(transpose_2d, dim=(n_state, dim), inputs=[A, A_used], device=device)
+        _launch(transpose_2d, dim=(n_state, dim), inputs=[A, A_used], device=device)
     d_arr, has_D = _or_empty(D, 1, dtype, device)
     dD_arr = dD if has_D else e1
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
@@ -318,7 +378,7 @@ def selective_scan_backward(
         dD.zero_()
     if has_bias:
         ddelta_bias.zero_()
-    wp.launch(
+    _launch(
         reduce_over_states, dim=(batch, n_win, dim),
         inputs=[u, delta, dt, A_used, a_transposed, B, C, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), g,
                 h_start, q_in, du, ddelta, dA_used, dD_arr, dbias_arr],
@@ -332,11 +392,11 @@ def selective_scan_backward(
     else:
         dB_part = wp.empty((batch, n_state, length, n_parts), dtype=dtype, device=device)
         dC_part = wp.empty((batch, n_state, length, n_parts), dtype=dtype, device=device)
-    wp.launch(
+    _launch(
         reduce_over_channels, dim=(batch, n_win, n_state, n_parts),
         inputs=[u, dt, A_used, a_transposed, B, C, g, h_start, q_in, dB_part, dC_part], device=device,
     )
     if n_parts > 1:
-        wp.launch(sum_parts, dim=(batch, n_state, length), inputs=[dB_part, dC_part, dB, dC], device=device)
+        _launch(sum_parts, dim=(batch, n_state, length), inputs=[dB_part, dC_part, dB, dC], device=device)
     if a_transposed:
-        wp.launch(transpose_2d, dim=(dim, n_state), inputs=[dA_used, dA], device=device)
+        _launch(transpose_2d, dim=(dim, n_state), inputs=[dA_used, dA], device=device)

@@ -1,0 +1,45 @@
+"""Helpers for recording hand-written adjoints on a user's ``wp.Tape``.
+
+:func:`active_tape` finds the tape to record on; :func:`accumulate_into` adds a computed
+gradient into an array's ``.grad`` (taped adjoints accumulate, they never overwrite).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+__all__ = ["active_tape", "accumulate_into"]
+
+wp.set_module_options({"enable_backward": False})
+
+
+def active_tape(tape: "wp.Tape | None" = None) -> "wp.Tape | None":
+    """``tape`` if given, else the tape of an enclosing ``with wp.Tape():`` block, else ``None``."""
+    if tape is not None:
+        return tape
+    for mod in (getattr(getattr(wp, "_src", None), "context", None), getattr(wp, "context", None)):
+        runtime = getattr(mod, "runtime", None)
+        if runtime is not None and hasattr(runtime, "tape"):
+            return runtime.tape
+    return None
+
+
+@wp.kernel
+def _add_flat(src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
+    i = wp.tid()
+    dst[i] = dst[i] + src[i]
+
+
+for _scalar in (wp.float32, wp.float64):
+    wp.overload(_add_flat, {"src": wp.array(dtype=_scalar), "dst": wp.array(dtype=_scalar)})
+
+
+def accumulate_into(dst: wp.array, src: wp.array) -> None:
+    """``dst += src`` elementwise for contiguous float32/float64 arrays of one shape (not taped)."""
+    if dst.shape != src.shape or dst.dtype != src.dtype:
+        raise ValueError(f"accumulate_into: shapes/dtypes differ: {dst.shape} {dst.dtype} vs {src.shape} {src.dtype}")
+    if dst.size == 0:
+        return
+    wp.launch(_add_flat, dim=dst.size, inputs=[src.flatten(), dst.flatten()], device=dst.device, record_tape=False)
