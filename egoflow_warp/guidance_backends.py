@@ -330,15 +330,21 @@ class TapeRunner(_RunnerBase):
         K = len(lrs)
         self._buffers(K)
         t, wp = self._t, self._wp
-        t["x_t"].copy_(x_t.detach())
-        t["v"].copy_(v.detach())
-        t["coef"].fill_(float(coef))
-        if K:
-            self._lrs_t[:K].copy_(torch.tensor(lrs, dtype=self._lrs_t.dtype))
+
+        def load_inputs() -> None:
+            t["x_t"].copy_(x_t.detach())
+            t["v"].copy_(v.detach())
+            t["coef"].fill_(float(coef))
+            if K:
+                self._lrs_t[:K].copy_(torch.tensor(lrs, dtype=self._lrs_t.dtype))
+
         with launch_stream(x_t):
             graph = self._graphs.get(K)
             if graph is None:
                 self._load_modules()
+                load_inputs()
+                self._steps(min(K, 1))  # eager warm-up: lazy loads and allocations happen before the capture
                 graph = self._graphs[K] = self._capture(K, warp_device(x_t))
+            load_inputs()
             wp.capture_launch(graph)
         return t["v"].clone(), self._costs.clone()
