@@ -23,8 +23,9 @@ from typing import Iterator
 
 import warp as wp
 
-from .scan_backward import WINDOW, backward_prepare, reduce_over_channels, reduce_over_states, sum_parts, window_carries
-from .scan_forward import STATE_GROUP, chunk_carry_forward, chunk_combine, delta_prepare, scan_finish, scan_output
+from .scan_backward import backward_prepare, reduce_over_channels, reduce_over_states, sum_parts, window_carries
+from .scan_backward_lane import lane_backward, lane_backward_finish
+from .scan_forward import STATE_GROUP, WINDOW, chunk_carry_forward, chunk_combine, delta_prepare, scan_finish, scan_output
 from .scan_gpu import (
     PACK_CHANNELS,
     PACK_MAX_STATES,
@@ -39,6 +40,7 @@ from .tape_utils import accumulate_into, active_tape
 __all__ = [
     "BACKWARD_IMPLS",
     "FORWARD_IMPLS",
+    "choose_backward_impl",
     "choose_chunk_len",
     "choose_forward_impl",
     "default_channel_parts",
@@ -52,10 +54,12 @@ __all__ = [
 #: one block per (batch, channel) with the states across the block's threads) and "lanes_packed"
 #: (8 channels x 4 lanes per warp, for N <= 32), both written for CUDA
 FORWARD_IMPLS = ("chunked", "lanes", "lanes_packed")
-#: backward variants: "windows" (the checkpointed window kernels of :mod:`.scan_backward`, ``A`` and
-#: ``dA`` read/accumulated as (dim, N)) and "windows_at" (the same kernels with ``A``/``dA`` in a
-#: state-major (N, dim) copy, so a warp's loads of ``A`` and atomic adds to ``dA`` are coalesced)
-BACKWARD_IMPLS = ("windows", "windows_at")
+#: backward variants: "windows" (the checkpointed window kernels of :mod:`.scan_backward`, parallel
+#: over time; ``A`` and ``dA`` read/accumulated as (dim, N)), "windows_at" (the same kernels with
+#: ``A``/``dA`` in a state-major (N, dim) copy, so a warp's loads of ``A`` and atomic adds to ``dA``
+#: are coalesced) and "lane" (:mod:`.scan_backward_lane`: one reverse sweep per lane group, each
+#: decay evaluated once, atomics into dB/dC: the CPU schedule)
+BACKWARD_IMPLS = ("windows", "windows_at", "lane")
 
 #: shortest time chunk the launcher will use (shorter chunks cost more in carries than they gain)
 MIN_CHUNK = 32
@@ -88,6 +92,16 @@ def choose_chunk_len(batch: int, dim: int, n_state: int, length: int, device) ->
     target = int(getattr(dev, "sm_count", 132) or 132) * THREADS_PER_SM
     n_chunks = max(1, min(-(-target // max(lanes, 1)), length // MIN_CHUNK))
     return max(1, -(-length // n_chunks))
+
+
+def choose_backward_impl(device) -> str:
+    """The backward variant used when none is forced: ``"lane"`` on CPU, ``"windows"`` on CUDA.
+
+    On CPU (one thread per launch) the single reverse sweep does the least work (about 2.5x less
+    than the windows schedule, which recomputes every window twice for its two reductions); on a GPU
+    its atomics into ``dB``/``dC`` contend across all channels, so the windows schedule is used.
+    """
+    return "lane" if wp.get_device(device).is_cpu else "windows"
 
 
 def choose_forward_impl(batch: int, dim: int, n_state: int, length: int, device) -> str:
@@ -155,6 +169,7 @@ def selective_scan_forward(
     dt: wp.array | None = None,
     y_pre: wp.array | None = None,
     last_state: wp.array | None = None,
+    h_ckpt: wp.array | None = None,
     chunk_len: int | None = None,
     impl: str | None = None,
     backward_impl: str | None = None,
@@ -164,7 +179,9 @@ def selective_scan_forward(
 
     Optional outputs: ``dt`` (B, L, D) the effective step (kept for the backward), ``y_pre``
     (B, L, D) the output before the ``silu(z)`` gate (needed by the backward when ``z`` is
-    given), ``last_state`` (B, D, N) the final ``h``.  ``chunk_len`` forces the time-chunk
+    given), ``last_state`` (B, D, N) the final ``h``, ``h_ckpt`` (B, ceil(L / WINDOW), N, D) the
+    state before every ``WINDOW``-step window (lets :func:`selective_scan_backward` skip
+    recomputing it; 1/16 of all the states).  ``chunk_len`` forces the time-chunk
     length of the ``"chunked"`` variant (``>= L``: one pass per lane group, no carries); default
     :func:`choose_chunk_len`.  ``impl`` forces a variant of :data:`FORWARD_IMPLS` (default
     :func:`choose_forward_impl`); both give the same outputs up to float rounding.
@@ -191,8 +208,10 @@ def selective_scan_forward(
             dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
         if z is not None and y_pre is None:
             y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
+        if h_ckpt is None:
+            h_ckpt = wp.empty((batch, -(-length // WINDOW), A.shape[1], dim), dtype=dtype, device=device)
     _forward(u, delta, A, B, C, y, D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus, dt=dt,
-             y_pre=y_pre, last_state=last_state, chunk_len=chunk_len, impl=impl)
+             y_pre=y_pre, last_state=last_state, h_ckpt=h_ckpt, chunk_len=chunk_len, impl=impl)
     if tape is None:
         return
 
@@ -206,6 +225,7 @@ def selective_scan_forward(
             dy, u, delta, dt, A, B, C, grads["u"], grads["delta"], grads["A"], grads["B"], grads["C"],
             D=D, dD=grads.get("D"), z=z, y_pre=y_pre, dz=grads.get("z"), delta_bias=delta_bias,
             ddelta_bias=grads.get("delta_bias"), delta_softplus=delta_softplus, dlast_state=dlast, impl=backward_impl,
+            h_ckpt=h_ckpt,
         )
         for name, a in taped.items():
             accumulate_into(a.grad, grads[name])
@@ -214,18 +234,23 @@ def selective_scan_forward(
     tape.record_func(backward=backward, arrays=list(taped.values()) + outputs)
 
 
-def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, chunk_len, impl) -> None:
+def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, h_ckpt, chunk_len, impl) -> None:
     """The launches of :func:`selective_scan_forward` (arguments as there; nothing taped)."""
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
+    n_win = -(-length // WINDOW)
+    if h_ckpt is not None and tuple(h_ckpt.shape) != (batch, n_win, n_state, dim):
+        raise ValueError(f"h_ckpt: expected shape {(batch, n_win, n_state, dim)}, got {tuple(h_ckpt.shape)}")
+    ckpt, want_ckpt = _or_empty(h_ckpt, 4, dtype, device)
     if impl is None:
         impl = choose_forward_impl(batch, dim, n_state, length, device)
     if impl not in FORWARD_IMPLS:
         raise ValueError(f"impl: expected one of {FORWARD_IMPLS} or None, got {impl!r}")
     if impl in ("lanes", "lanes_packed"):
         _lanes_forward(u, delta, A, B, C, y, D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus,
-                       dt=dt, y_pre=y_pre, last_state=last_state, packed=impl == "lanes_packed")
+                       dt=dt, y_pre=y_pre, last_state=last_state, ckpt=ckpt, want_ckpt=want_ckpt,
+                       packed=impl == "lanes_packed")
         return
     if chunk_len is None:
         chunk_len = choose_chunk_len(batch, dim, n_state, length, device)
@@ -254,7 +279,7 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     last, want_last = _or_empty(last_state, 3, dtype, device)
     _launch(
         scan_output, dim=(batch, n_groups, n_chunks, dim),
-        inputs=[u, dt, A, B, C, chunk_len, start, has_start, y_part, last, want_last], device=device,
+        inputs=[u, dt, A, B, C, chunk_len, start, has_start, y_part, last, want_last, ckpt, want_ckpt], device=device,
     )
     d_arr, has_D = _or_empty(D, 1, dtype, device)
     z_arr, has_z = _or_empty(z, 3, dtype, device)
@@ -264,7 +289,8 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     _launch(scan_finish, dim=(batch, length, dim), inputs=[y_part, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
 
 
-def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, packed) -> None:
+def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pre, last_state, ckpt, want_ckpt,
+                   packed) -> None:
     """The ``"lanes"`` / ``"lanes_packed"`` forwards (:mod:`.scan_gpu`): arguments and outputs as the chunked one."""
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
@@ -291,14 +317,14 @@ def _lanes_forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt
         with _cpu_blocks(device):
             _launch_tiled(
                 packed_forward, dim=(batch, -(-dim // int(PACK_CHANNELS))), block_dim=lanes,
-                inputs=[u, dt, A, Bt, Ct, y_sum.reshape((batch, length, dim)), last, want_last], device=device,
+                inputs=[u, dt, A, Bt, Ct, y_sum.reshape((batch, length, dim)), last, want_last, ckpt, want_ckpt], device=device,
             )
         _launch(scan_finish, dim=(batch, length, dim), inputs=[y_sum, u, d_arr, has_D, z_arr, has_z, pre, y], device=device)
         return
     with _cpu_blocks(device):
         _launch_tiled(
             lanes_forward, dim=(batch, dim), block_dim=lanes,
-            inputs=[u, dt, A, Bt, Ct, d_arr, has_D, z_arr, has_z, pre, y, last, want_last], device=device,
+            inputs=[u, dt, A, Bt, Ct, d_arr, has_D, z_arr, has_z, pre, y, last, want_last, ckpt, want_ckpt], device=device,
         )
 
 
@@ -327,57 +353,75 @@ def selective_scan_backward(
     dlast_state: wp.array | None = None,
     channel_parts: int | None = None,
     impl: str | None = None,
+    h_ckpt: wp.array | None = None,
 ) -> None:
     """Gradients of a loss through :func:`selective_scan_forward`, written into the ``d*`` arrays.
 
-    ``impl`` picks a variant of :data:`BACKWARD_IMPLS` (default ``"windows"``); both give the
-    same gradients up to float rounding (``dA``'s atomic adds are unordered in either).
+    ``impl`` picks a variant of :data:`BACKWARD_IMPLS` (default :func:`choose_backward_impl`:
+    ``"lane"`` on CPU, ``"windows"`` on CUDA); all give the same gradients up to float rounding
+    (their atomic adds are unordered).
 
-    ``dy`` (B, L, D) is dL/dy (time-major like every sequence here); ``dlast_state`` (B, D, N), if given, dL/d last_state.  ``dt`` and
-    ``y_pre`` are the forward's saved outputs (``y_pre`` needed when ``z`` is given).  ``dA``,
-    ``dD`` and ``ddelta_bias`` are overwritten (zeroed here, then accumulated).  ``dD`` /
-    ``dz`` / ``ddelta_bias`` are required exactly when ``D`` / ``z`` / ``delta_bias`` are given.
-    ``channel_parts`` forces the number of channel slices of the dB/dC reduction
+    ``dy`` (B, L, D) is dL/dy (time-major like every sequence here); ``dlast_state`` (B, D, N), if
+    given, dL/d last_state.  ``dt``, ``y_pre`` and ``h_ckpt`` are the forward's saved outputs
+    (``y_pre`` needed when ``z`` is given; ``h_ckpt`` (B, ceil(L / WINDOW), N, D), the state
+    before every window, saves recomputing it: one ``exp`` per state-step).  ``dA``, ``dD`` and
+    ``ddelta_bias`` are overwritten (zeroed here, then accumulated).  ``dD`` / ``dz`` /
+    ``ddelta_bias`` are required exactly when ``D`` / ``z`` / ``delta_bias`` are given.
+    ``channel_parts`` forces the number of channel slices of the windows' dB/dC reduction
     (default :func:`default_channel_parts`).
     """
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
     n_win = -(-length // WINDOW)
-    impl = "windows" if impl is None else impl
+    impl = choose_backward_impl(device) if impl is None else impl
     if impl not in BACKWARD_IMPLS:
         raise ValueError(f"impl: expected one of {BACKWARD_IMPLS} or None, got {impl!r}")
-    a_transposed = int(impl == "windows_at")
+    if h_ckpt is not None and tuple(h_ckpt.shape) != (batch, n_win, n_state, dim):
+        raise ValueError(f"h_ckpt: expected shape {(batch, n_win, n_state, dim)}, got {tuple(h_ckpt.shape)}")
     e1 = _empty_like_dims(1, dtype, device)
 
     has_z = int(z is not None)
     g = wp.empty((batch, length, dim), dtype=dtype, device=device) if has_z else dy
     if has_z:
         _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
-
-    carry_a = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
-    h_start = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
-    q_in = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
-    n_groups = -(-n_state // STATE_GROUP)
-    _launch(window_carries, dim=(batch, n_groups, n_win, dim), inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in], device=device)
     q_end, has_q_end = _or_empty(dlast_state, 3, dtype, device)
-    _launch(chunk_combine, dim=(batch, n_state, dim), inputs=[carry_a, h_start, 1, q_in, 1, q_end, has_q_end], device=device)
+    d_arr, has_D = _or_empty(D, 1, dtype, device)
+    dD_arr = dD if has_D else e1
+    bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
+    dbias_arr = ddelta_bias if has_bias else e1
+    for a in (dA, dD if has_D else None, ddelta_bias if has_bias else None):
+        if a is not None:
+            a.zero_()
+    n_groups = -(-n_state // STATE_GROUP)
+    want_q = int(impl != "lane")
+    carry_a = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
+    q_in = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device) if want_q else _empty_like_dims(4, dtype, device)
+    need_h = int(h_ckpt is None)
+    h_start = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device) if need_h else h_ckpt
+    if need_h or want_q:
+        _launch(window_carries, dim=(batch, n_groups, n_win, dim),
+                inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in, need_h, want_q], device=device)
+        _launch(chunk_combine, dim=(batch, n_state, dim),
+                inputs=[carry_a, h_start, need_h, q_in, want_q, q_end, has_q_end], device=device)
     del carry_a
 
-    dA.zero_()
+    if impl == "lane":
+        for a in (du, ddelta, dB, dC):
+            a.zero_()
+        _launch(lane_backward, dim=(batch, n_groups, dim),
+                inputs=[u, dt, A, B, C, g, h_start, q_end, has_q_end, du, ddelta, dA, dB, dC], device=device)
+        _launch(lane_backward_finish, dim=(batch, dim),
+                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), du, ddelta, dD_arr, dbias_arr],
+                device=device)
+        return
+
+    a_transposed = int(impl == "windows_at")
     A_used, dA_used = A, dA
     if a_transposed:
         A_used = wp.empty((n_state, dim), dtype=dtype, device=device)
         dA_used = wp.zeros((n_state, dim), dtype=dtype, device=device)
         _launch(transpose_2d, dim=(n_state, dim), inputs=[A, A_used], device=device)
-    d_arr, has_D = _or_empty(D, 1, dtype, device)
-    dD_arr = dD if has_D else e1
-    bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
-    dbias_arr = ddelta_bias if has_bias else e1
-    if has_D:
-        dD.zero_()
-    if has_bias:
-        ddelta_bias.zero_()
     _launch(
         reduce_over_states, dim=(batch, n_win, dim),
         inputs=[u, delta, dt, A_used, a_transposed, B, C, d_arr, has_D, bias, has_bias, int(bool(delta_softplus)), g,

@@ -35,15 +35,13 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import STATE_GROUP, sigmoid
+from .scan_forward import STATE_GROUP, WINDOW, sigmoid
 
 __all__ = ["WINDOW", "backward_prepare", "window_carries", "reduce_over_states", "reduce_over_channels", "sum_parts"]
 
 # explicit adjoint kernels below: Warp's generated adjoints are never used, so don't build them
 wp.set_module_options({"enable_backward": False})
 
-#: steps per checkpoint window (registers; the unrolled inner loops)
-WINDOW = wp.constant(16)
 
 
 @wp.kernel
@@ -77,6 +75,8 @@ def window_carries(
     carry_a: wp.array4d(dtype=Any),  # (B, nW, N, D) out: prod exp(dt A) over the window
     carry_h: wp.array4d(dtype=Any),  # (B, nW, N, D) out: end state from h = 0
     carry_q: wp.array4d(dtype=Any),  # (B, nW, N, D) out: q at the window start from q = 0 at its end
+    do_h: int,  # 0: the forward saved the window start states; skip the state sweep (carry_h unused)
+    do_q: int,  # 0: skip the adjoint sweep (carry_q unused)
 ):
     """Both affine maps of one window (state forward, adjoint backward) for STATE_GROUP states.
 
@@ -99,13 +99,16 @@ def window_carries(
     dt_sum = u.dtype(0.0)
     for t in range(t0, t1):
         dtv = dt[b, t, d]
-        du = dtv * u[b, t, d]
         dt_sum += dtv
-        for k in range(STATE_GROUP):
-            n = n0 + k
-            if n < N:
-                h[k] = wp.exp(dtv * a[k]) * h[k] + du * Bm[b, n, t]
+        if do_h != 0:
+            du = dtv * u[b, t, d]
+            for k in range(STATE_GROUP):
+                n = n0 + k
+                if n < N:
+                    h[k] = wp.exp(dtv * a[k]) * h[k] + du * Bm[b, n, t]
     for i in range(t1 - t0):
+        if do_q == 0:
+            break
         t = t1 - 1 - i
         dtv = dt[b, t, d]
         gv = g[b, t, d]
@@ -117,8 +120,10 @@ def window_carries(
         n = n0 + k
         if n < N:
             carry_a[b, j, n, d] = wp.exp(a[k] * dt_sum)
-            carry_h[b, j, n, d] = h[k]
-            carry_q[b, j, n, d] = q[k]
+            if do_h != 0:
+                carry_h[b, j, n, d] = h[k]
+            if do_q != 0:
+                carry_q[b, j, n, d] = q[k]
 
 
 @wp.kernel

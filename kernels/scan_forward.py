@@ -34,6 +34,7 @@ import warp as wp
 
 __all__ = [
     "STATE_GROUP",
+    "WINDOW",
     "delta_prepare",
     "chunk_carry_forward",
     "chunk_combine",
@@ -46,6 +47,9 @@ wp.set_module_options({"enable_backward": False})
 
 #: states per thread in :data:`scan_output` (registers; the unrolled inner loop)
 STATE_GROUP = wp.constant(16)
+#: steps per checkpoint window of the backward (see :mod:`.scan_backward`): the forward can save
+#: the state before every window, ``h_ckpt[b, w] = h[w * WINDOW - 1]`` (zero for ``w = 0``)
+WINDOW = wp.constant(16)
 
 @wp.func
 def softplus(x: Any):
@@ -155,6 +159,8 @@ def scan_output(
     y_part: wp.array4d(dtype=Any),  # (nG, B, L, D) out: sum over the group's states of C h
     last_state: wp.array3d(dtype=Any),  # (B, D, N) out when want_last != 0
     want_last: int,
+    h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) out when want_ckpt != 0: state before each window
+    want_ckpt: int,
 ):
     """One thread per (b, group of STATE_GROUP states, chunk, d); states in registers.
 
@@ -177,6 +183,10 @@ def scan_output(
             if has_start != 0:
                 h[k] = start[b, c, n, d]
     for t in range(t0, t1):
+        if want_ckpt != 0 and t % WINDOW == 0:
+            for k in range(STATE_GROUP):
+                if n0 + k < N:
+                    h_ckpt[b, t // WINDOW, n0 + k, d] = h[k]
         dtv = dt[b, t, d]
         du = dtv * u[b, t, d]
         acc = u.dtype(0.0)
@@ -226,7 +236,10 @@ def _declare_overloads() -> None:
         wp.overload(delta_prepare, {"delta": a3, "delta_bias": a1, "dt": a3})
         wp.overload(chunk_carry_forward, {"u": a3, "dt": a3, "A": a2, "Bm": a3, "carry_a": a4, "carry_b": a4})
         wp.overload(chunk_combine, {"carry_a": a4, "carry_b": a4, "carry_r": a4, "q_end": a3})
-        wp.overload(scan_output, {"u": a3, "dt": a3, "A": a2, "Bm": a3, "Cm": a3, "start": a4, "y_part": a4, "last_state": a3})
+        wp.overload(
+            scan_output,
+            {"u": a3, "dt": a3, "A": a2, "Bm": a3, "Cm": a3, "start": a4, "y_part": a4, "last_state": a3, "h_ckpt": a4},
+        )
         wp.overload(scan_finish, {"y_part": a4, "u": a3, "D": a1, "z": a3, "y_pre": a3, "y": a3})
 
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import sigmoid
+from .scan_forward import WINDOW, sigmoid
 
 __all__ = [
     "LANE_STATES",
@@ -119,6 +119,8 @@ def lanes_forward(
     y: wp.array3d(dtype=Any),  # (B, L, D) out
     last_state: wp.array3d(dtype=Any),  # (B, D, N) out when want_last
     want_last: int,
+    h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) out when want_ckpt: state before each window
+    want_ckpt: int,
 ):
     """One block per (b, d); lane ``j`` owns states ``j + k * block_dim`` for ``k < LANE_STATES``.
 
@@ -140,6 +142,11 @@ def lanes_forward(
     if has_D != 0:
         skip = D[d]
     for t in range(L):
+        if want_ckpt != 0 and t % WINDOW == 0:
+            for k in range(LANE_STATES):
+                n = lane + k * lanes
+                if n < N:
+                    h_ckpt[b, t // WINDOW, n, d] = h[k]
         dtv = dt[b, t, d]
         uv = u[b, t, d]
         du = dtv * uv
@@ -174,6 +181,8 @@ def packed_forward(
     ysum: wp.array3d(dtype=Any),  # (B, L, D) out: sum_n C h (no skip term, no gate)
     last_state: wp.array3d(dtype=Any),  # (B, D, N) out when want_last
     want_last: int,
+    h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) out when want_ckpt: state before each window
+    want_ckpt: int,
 ):
     """Small-N layout: one warp holds PACK_CHANNELS channels x PACK_LANES lanes (block_dim 32).
 
@@ -199,6 +208,11 @@ def packed_forward(
         if n < N:
             a[k] = A[d, n]
     for t in range(L):
+        if want_ckpt != 0 and t % WINDOW == 0 and d0 + c < n_dim:
+            for k in range(LANE_STATES):
+                n = j + k * PACK_LANES
+                if n < N:
+                    h_ckpt[b, t // WINDOW, n, d] = h[k]
         dtv = dt[b, t, d]
         du = dtv * u[b, t, d]
         acc = zero
@@ -220,14 +234,17 @@ def packed_forward(
 def _declare_overloads() -> None:
     """Both float overloads up front so the module compiles once per device and block size."""
     for scalar in (wp.float32, wp.float64):
-        a1, a2, a3 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
+        a1, a2, a3, a4 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
         wp.overload(swap_last_axes, {"src": a3, "dst": a3})
         wp.overload(transpose_2d, {"src": a2, "dst": a2})
         wp.overload(
             lanes_forward,
-            {"u": a3, "dt": a3, "A": a2, "Bt": a3, "Ct": a3, "D": a1, "z": a3, "y_pre": a3, "y": a3, "last_state": a3},
+            {"u": a3, "dt": a3, "A": a2, "Bt": a3, "Ct": a3, "D": a1, "z": a3, "y_pre": a3, "y": a3, "last_state": a3,
+             "h_ckpt": a4},
         )
-        wp.overload(packed_forward, {"u": a3, "dt": a3, "A": a2, "Bt": a3, "Ct": a3, "ysum": a3, "last_state": a3})
+        wp.overload(
+            packed_forward, {"u": a3, "dt": a3, "A": a2, "Bt": a3, "Ct": a3, "ysum": a3, "last_state": a3, "h_ckpt": a4}
+        )
 
 
 _declare_overloads()

@@ -137,7 +137,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, chunk_size, forward_impl, backward_impl):
-        from .scan import selective_scan_forward
+        from .scan import WINDOW, selective_scan_forward
 
         u, delta, z = _time_major(u), _time_major(delta), _time_major(z)  # (B, L, D)
         A, B, C = A.contiguous(), B.contiguous(), C.contiguous()
@@ -147,13 +147,16 @@ class _SelectiveScanFunction(torch.autograd.Function):
         dt = torch.empty_like(u)
         y_pre = torch.empty_like(u) if z is not None else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
+        # the state before every WINDOW steps (1/16 of all states), kept only when a backward will run
+        h_ckpt = u.new_empty(batch, -(-length // WINDOW), A.shape[1], dim) if any(ctx.needs_input_grad) else None
         with launch_stream(u):
             selective_scan_forward(
                 to_warp(u), to_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),
                 D=_opt_warp(D), z=_opt_warp(z), delta_bias=_opt_warp(delta_bias), delta_softplus=delta_softplus,
-                dt=to_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), chunk_len=chunk_size, impl=forward_impl,
+                dt=to_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), h_ckpt=_opt_warp(h_ckpt),
+                chunk_len=chunk_size, impl=forward_impl,
             )
-        ctx.save_for_backward(u, delta, dt, A, B, C, D, z, y_pre, delta_bias)
+        ctx.save_for_backward(u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt)
         ctx.delta_softplus = bool(delta_softplus)
         ctx.backward_impl = backward_impl
         y = y.transpose(1, 2)  # (B, D, L) view
@@ -163,7 +166,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
     def backward(ctx, dy, dlast=None):
         from .scan import selective_scan_backward
 
-        u, delta, dt, A, B, C, D, z, y_pre, delta_bias = ctx.saved_tensors  # sequences time-major
+        u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # sequences time-major
         dy = _time_major(dy)
         du, ddelta = torch.empty_like(u), torch.empty_like(u)
         dA = torch.empty_like(A)
@@ -178,6 +181,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
                 D=_opt_warp(D), dD=_opt_warp(dD), z=_opt_warp(z), y_pre=_opt_warp(y_pre), dz=_opt_warp(dz),
                 delta_bias=_opt_warp(delta_bias), ddelta_bias=_opt_warp(dbias), delta_softplus=ctx.delta_softplus,
                 dlast_state=None if dlast is None else to_warp(dlast.contiguous()), impl=ctx.backward_impl,
+                h_ckpt=_opt_warp(h_ckpt),
             )
         dz = None if dz is None else dz.transpose(1, 2)
         return du.transpose(1, 2), ddelta.transpose(1, 2), dA, dB, dC, dD, dz, dbias, None, None, None, None, None
@@ -231,9 +235,10 @@ def selective_scan(
             a block reduction per step; written for CUDA, runs on CPU only as slow emulated
             lanes for testing).  Default: :func:`egoflow_warp.kernels.scan.choose_forward_impl`.
             The backward is the same for both.
-        backward_impl: force a backward variant (keyword-only): ``"windows"`` (default) or
-            ``"windows_at"`` (the same kernels reading ``A`` / accumulating ``dA`` in a
-            state-major copy, coalesced on GPUs); see :data:`egoflow_warp.kernels.scan.BACKWARD_IMPLS`.
+        backward_impl: force a backward variant (keyword-only): ``"lane"`` (one reverse sweep per
+            lane group; the CPU default), ``"windows"`` (parallel over time windows; the CUDA
+            default) or ``"windows_at"`` (those kernels reading ``A`` / accumulating ``dA`` in a
+            state-major copy); see :data:`egoflow_warp.kernels.scan.BACKWARD_IMPLS`.
         check_finite: reject NaN/Inf inputs (one host sync); pass False inside tight loops.
 
     Returns:
@@ -243,7 +248,9 @@ def selective_scan(
     All tensors share ``u``'s dtype (float32 or float64) and device (CPU or CUDA); anything else
     raises ``ValueError`` naming the argument (nothing is converted).  Gradients flow to every
     tensor input (u, delta, A, B, C, D, z, delta_bias), computed by hand-written Warp adjoint
-    kernels that recompute the states from checkpoints every 16 steps instead of storing them.
+    kernels that recompute the states from checkpoints every 16 steps instead of storing them
+    (the forward saves those checkpoints when a gradient is needed: ``batch * dim * N * L / 16``
+    values).
     Numerically stable for long sequences and very negative ``dt * A``: no step divides by a
     product of decays.
     """

@@ -85,15 +85,18 @@ CASES = [
 def test_matches_reference_float64(length, n_state, opt_name):
     tensors, kwargs, flags = make_inputs(2, 3, n_state, length, opts=OPTION_SETS[opt_name], seed=length * 7 + n_state)
     ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
-    # both forward variants forced explicitly: one pass per lane group, and the chunked scan
-    for chunk in (length, max(1, length // 5)):
-        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk)
+    # both forward schedules forced explicitly (one pass per lane group, and the chunked scan),
+    # each with both backward schedules (one reverse sweep per lane group, and the windows)
+    for chunk, backward_impl in ((length, "lane"), (max(1, length // 5), "lane"), (length, "windows"),
+                                 (max(1, length // 5), "windows")):
+        out, grads = run_with_grads(selective_scan, tensors, kwargs, flags, chunk_size=chunk, backward_impl=backward_impl)
+        what = f"(chunk {chunk}, {backward_impl})"
         for i, (o, r) in enumerate(zip(out, ref_out)):
             assert o.shape == r.shape
-            assert_close(o, r, rtol=1e-10, atol=1e-12, what=f"output {i} (chunk {chunk})")
+            assert_close(o, r, rtol=1e-10, atol=1e-12, what=f"output {i} {what}")
         for name, r in ref_grads.items():
             assert grads[name].shape == r.shape
-            assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"d{name} (chunk {chunk})")
+            assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"d{name} {what}")
 
 
 def test_float32_close_to_float64_reference():
@@ -345,7 +348,7 @@ def test_bad_forward_impl_raises():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("shape", [(2, 3, 16, 64), (1, 8, 256, 80), (3, 13, 17, 257), (2, 3, 300, 20), (1, 20, 32, 1500)])
 def test_cuda_gpu_variants_match_reference(dtype, shape):
-    combos = [("lanes", None), ("lanes", "windows_at"), ("chunked", "windows_at")]
+    combos = [("lanes", None), ("lanes", "windows_at"), ("chunked", "windows_at"), ("chunked", "lane")]
     if shape[2] <= 32:
         combos += [("lanes_packed", None)]
     runs = [(f"{f}/{b}", dict(forward_impl=f, backward_impl=b)) for f, b in combos]
@@ -377,7 +380,7 @@ def test_raw_backward_channel_slices_match_single_pass():
         selective_scan_backward(
             to_warp(dy), to_warp(u), to_warp(delta), to_warp(dt), to_warp(A), to_warp(B), to_warp(C),
             *(to_warp(g) for g in grads[:5]), D=to_warp(kwargs["D"]), dD=to_warp(grads[5]), delta_softplus=True,
-            channel_parts=parts,
+            channel_parts=parts, impl="windows",
         )
         wp.synchronize()
         results.append(grads)
@@ -390,3 +393,44 @@ def test_raw_backward_channel_slices_match_single_pass():
         torch.testing.assert_close(single[i], r, rtol=1e-10, atol=1e-12)
         for other in sliced:
             torch.testing.assert_close(other[i], single[i], rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("backward_impl", ["lane", "windows", "windows_at"])
+@pytest.mark.parametrize("forward_impl,chunk", [("chunked", None), ("chunked", 7), ("lanes", None), ("lanes_packed", None)])
+def test_raw_backward_with_and_without_saved_checkpoints(forward_impl, chunk, backward_impl):
+    # h_ckpt saved by every forward schedule == the backward's own recomputation; both == the reference
+    from egoflow_warp.kernels import selective_scan_backward, selective_scan_forward
+    from egoflow_warp.kernels.scan import WINDOW
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    tensors, kwargs, flags = make_inputs(2, 5, 9, 41, opts=OPTION_SETS["all"], seed=44)
+    seq = {k: kwargs[k].transpose(1, 2).contiguous() if k == "z" else kwargs[k] for k in kwargs}
+    u, delta = (tensors[k].transpose(1, 2).contiguous() for k in ("u", "delta"))  # time-major (batch, L, dim)
+    A, B, C = (tensors[k] for k in ("A", "B", "C"))
+    y, dt, y_pre = torch.empty_like(u), torch.empty_like(u), torch.empty_like(u)
+    ckpt = torch.full((2, -(-41 // WINDOW), 9, 5), float("nan"), dtype=torch.float64)
+    opt = {k: to_warp(v) for k, v in seq.items()}
+    selective_scan_forward(*(to_warp(t) for t in (u, delta, A, B, C)), to_warp(y), **opt, delta_softplus=True,
+                           dt=to_warp(dt), y_pre=to_warp(y_pre), h_ckpt=to_warp(ckpt), chunk_len=chunk, impl=forward_impl)
+    assert torch.isfinite(ckpt).all() and (ckpt[:, 0] == 0).all()  # every window start written; h[-1] = 0
+    dy = torch.randn(u.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    results = []
+    for saved in (to_warp(ckpt), None):
+        grads = [torch.empty_like(t) for t in (u, delta, A, B, C, seq["D"], seq["z"], seq["delta_bias"])]
+        selective_scan_backward(
+            to_warp(dy), to_warp(u), to_warp(delta), to_warp(dt), to_warp(A), to_warp(B), to_warp(C),
+            *(to_warp(g) for g in grads[:5]), D=opt["D"], dD=to_warp(grads[5]), z=opt["z"], y_pre=to_warp(y_pre),
+            dz=to_warp(grads[6]), delta_bias=opt["delta_bias"], ddelta_bias=to_warp(grads[7]), delta_softplus=True,
+            impl=backward_impl, h_ckpt=saved,
+        )
+        results.append(grads)
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in {**tensors, **kwargs}.items()}
+    y_ref = selective_scan_ref(*(leaves[k] for k in ("u", "delta", "A", "B", "C")), **{k: leaves[k] for k in kwargs},
+                               delta_softplus=True)
+    torch.testing.assert_close(y.transpose(1, 2), y_ref.detach(), rtol=1e-12, atol=1e-12)
+    ref = torch.autograd.grad((y_ref * dy.transpose(1, 2)).sum(), [leaves[k] for k in ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")])
+    names = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+    for grads in results:
+        for name, g, r in zip(names, grads, ref):
+            g = g.transpose(1, 2) if name in ("u", "delta", "z") else g
+            assert_close(g, r, rtol=1e-10, atol=1e-12, what=f"{forward_impl}/{backward_impl} d{name}")

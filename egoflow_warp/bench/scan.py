@@ -11,7 +11,8 @@ over the measured ``wp.exp`` throughput.  ``x floor`` = time / max(memory floor,
 
 Rows: ``warp(auto chunk=..)`` the default, ``warp(chunk=c)`` forced forward chunk lengths,
 ``warp(lanes)`` the block-per-channel forward of :mod:`egoflow_warp.kernels.scan_gpu` (same
-backward), ``warp(<forward>/windows_at)`` the backward with state-major ``A``/``dA``,
+backward), ``warp(<forward>/<backward>)`` another backward schedule (``windows``, ``windows_at``
+with state-major ``A``/``dA``, ``lane``; the default is ``lane`` on CPU, ``windows`` on CUDA),
 ``reference``, and ``mamba_ssm`` when importable.
 """
 
@@ -202,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--variants", default=None,
         help="extra Warp variants 'forward[/backward]' to time, e.g. 'lanes,chunked/windows_at' "
-             "(default on cuda: 'lanes,lanes_packed,chunked/windows_at,lanes/windows_at'; on cpu: none; "
+             "(default on cuda: 'lanes,lanes_packed,chunked/windows_at,lanes/windows_at,chunked/lane'; on cpu: 'chunked/windows'; "
              "lanes_packed rows only where N <= 32)",
     )
     parser.add_argument("--profile", action="store_true", help="cuda: print the per-kernel GPU times of each Warp row")
@@ -221,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         shapes, warmup, repeat = args.shapes or (CUDA_SHAPES if device.type == "cuda" else CPU_SHAPES), args.warmup, args.repeat
     from egoflow_warp.kernels.scan import BACKWARD_IMPLS, FORWARD_IMPLS
 
-    default_variants = "lanes,lanes_packed,chunked/windows_at,lanes/windows_at" if device.type == "cuda" else ""
+    default_variants = ("lanes,lanes_packed,chunked/windows_at,lanes/windows_at,chunked/lane" if device.type == "cuda"
+                        else "chunked/windows")
     variants = [v.strip() for v in (args.variants if args.variants is not None else default_variants).split(",") if v.strip()]
     for v in variants:
         forward, _, backward = v.partition("/")
