@@ -35,7 +35,7 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import STATE_GROUP, WINDOW, sigmoid
+from .scan_forward import STATE_GROUP, WINDOW, sigmoid, step_grad
 
 __all__ = ["WINDOW", "backward_prepare", "window_carries", "reduce_over_states", "reduce_over_channels", "sum_parts"]
 
@@ -214,13 +214,7 @@ def reduce_over_states(
             if has_D != 0:
                 du_t += D[d] * gv[k]
                 dD_acc += gv[k] * uv[k]
-            ddt = ddt_acc[k]
-            if use_softplus != 0:
-                raw = delta[b, t, d]
-                if has_bias != 0:
-                    raw = raw + delta_bias[d]
-                if raw <= u.dtype(20.0):
-                    ddt = ddt * sigmoid(raw)
+            ddt = step_grad(ddt_acc[k], delta, delta_bias, has_bias, use_softplus, b, t, d)
             du[b, t, d] = du_t
             ddelta[b, t, d] = ddt
             dbias_acc += ddt

@@ -24,7 +24,7 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import STATE_GROUP, WINDOW, sigmoid
+from .scan_forward import STATE_GROUP, WINDOW, step_grad
 
 __all__ = ["lane_backward", "lane_backward_finish"]
 
@@ -139,14 +139,8 @@ def lane_backward_finish(
         if has_D != 0:
             du[b, t, d] = du[b, t, d] + D[d] * gv
             dD_acc += gv * u[b, t, d]
-        v = ddelta[b, t, d]
-        if use_softplus != 0:
-            raw = delta[b, t, d]
-            if has_bias != 0:
-                raw = raw + delta_bias[d]
-            if raw <= u.dtype(20.0):
-                v = v * sigmoid(raw)
-            ddelta[b, t, d] = v
+        v = step_grad(ddelta[b, t, d], delta, delta_bias, has_bias, use_softplus, b, t, d)
+        ddelta[b, t, d] = v
         dbias_acc += v
     if has_D != 0:
         wp.atomic_add(dD, d, dD_acc)

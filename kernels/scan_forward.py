@@ -62,6 +62,20 @@ def softplus(x: Any):
 
 
 @wp.func
+def step_grad(grad: Any, delta: wp.array3d(dtype=Any), delta_bias: wp.array(dtype=Any), has_bias: int,
+              use_softplus: int, b: int, t: int, d: int):
+    """dL/d delta[b, t, d] from ``grad`` = dL/d dt through ``dt = softplus(delta + bias)`` (when on)."""
+    if use_softplus == 0:
+        return grad
+    raw = delta[b, t, d]
+    if has_bias != 0:
+        raw = raw + delta_bias[d]
+    if raw > type(grad)(20.0):  # softplus is the identity there (torch's threshold)
+        return grad
+    return grad * sigmoid(raw)
+
+
+@wp.func
 def sigmoid(x: Any):
     """``1 / (1 + exp(-x))``; exp overflow gives the exact limit 0, never NaN."""
     return type(x)(1.0) / (type(x)(1.0) + wp.exp(-x))
