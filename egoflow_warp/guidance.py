@@ -36,11 +36,12 @@ Backends (``GuidanceConfig.backend``), all computing the same thing:
 The fused backend has kernels computing the same thing (``GuidanceConfig.fused_variant``):
 ``"v1"`` (:func:`egoflow_warp.kernels.guidance.fused_guidance_kernel`), ``"v2"``
 (:func:`egoflow_warp.kernels.guidance_v2.fused_guidance_v2_kernel`: each smoothness term evaluated
-once per inner step, two barriers per step, per-frame box candidate lists) and ``"v2r"`` (v2
-capped at 128 registers per thread on CUDA, so 8 blocks of 64 threads share an SM; identical to
-v2 on CPU). ``"auto"`` (default) takes the fastest *measured* one per device: v2 on CPU (1.5-1.9x
-faster than v1 on the 2-core CPU, bitwise the same result) and v1 on CUDA (the one timed on an
-H100; v2/v2r have not run on a GPU yet).
+once per inner step, two barriers per step, per-frame box candidate lists), and ``"v1r"`` /
+``"v2r"`` (those capped at 128 registers per thread on CUDA, so 8 blocks of 64 threads share an
+SM; identical on CPU). ``"auto"`` (default) takes the fastest *measured* one
+(:func:`egoflow_warp.guidance_backends.auto_fused_variant`): v2 on CPU (1.5-1.9x faster than v1
+on the 2-core CPU, bitwise the same result); on an H100 v2 up to 256 trajectories (1.3x faster
+at B=1) and v1 above (1.5x faster than v2 at B=1024).
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ TARGETS = ("next_state", "clean_sample")
 BACKENDS = ("auto", "fused", "tape", "torch")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 LR_SCHEDULE_OVER = ("inner", "ode")
-FUSED_VARIANTS = ("auto", "v1", "v2", "v2r")
+FUSED_VARIANTS = ("auto", "v1", "v1r", "v2", "v2r")
 
 
 class NormalizerLike(Protocol):
@@ -102,7 +103,7 @@ class GuidanceConfig:
       steps damp chatter), or ``"ode"``: over the sampling run (``s = 1 - t``, needs ``t``; strong
       guidance while noisy, gentle near the data).
     * ``backend``: ``"auto" | "fused" | "tape" | "torch"`` (module docstring).
-    * ``fused_variant``: ``"auto" | "v1" | "v2" | "v2r"``, the kernel of the fused backend (module
+    * ``fused_variant``: ``"auto" | "v1" | "v1r" | "v2" | "v2r"``, the kernel of the fused backend (module
       docstring); all give the same result up to float rounding (on CPU bitwise), they differ
       only in speed.
 

@@ -101,12 +101,27 @@ def _packed_boxes(tensors) -> torch.Tensor:
     return torch.cat([center, size, rotation.flatten(-2), valid.to(center.dtype)[..., None]], -1).contiguous()
 
 
+#: largest batch for which ``fused_variant="auto"`` picks v2 on CUDA (H100, 20 x 50 steps, T=80,
+#: M=50: v2 11.4 / 15.0 / 19.1 ms vs v1 15.1 / 18.7 / 20.4 ms at B = 1 / 16 / 256, but 47.1 vs
+#: 31.3 ms at B = 1024)
+CUDA_V2_MAX_BATCH = 256
+
+
+def auto_fused_variant(batch: int, device: torch.device) -> str:
+    """The fused kernel ``fused_variant="auto"`` runs: v2 on CPU (1.5-1.9x faster than v1 there,
+    bitwise the same result); on CUDA v2 up to :data:`CUDA_V2_MAX_BATCH` trajectories, v1 above."""
+    if device.type != "cuda":
+        return "v2"
+    return "v2" if batch <= CUDA_V2_MAX_BATCH else "v1"
+
+
 class FusedRunner(_RunnerBase):
     """One launch of the fused guidance kernel per call: ``config.fused_variant`` ``"v1"``
-    (:func:`egoflow_warp.kernels.guidance.fused_guidance_kernel`), ``"v2"``
-    (:func:`egoflow_warp.kernels.guidance_v2.fused_guidance_v2_kernel`) or ``"v2r"`` (the same,
-    capped at 128 registers per thread on CUDA); ``block_dim`` overrides
-    :func:`default_block_dim` on CUDA (a tuning knob)."""
+    (:func:`egoflow_warp.kernels.guidance.fused_guidance_kernel`), ``"v1r"`` (the same, capped at
+    128 registers per thread on CUDA), ``"v2"``
+    (:func:`egoflow_warp.kernels.guidance_v2.fused_guidance_v2_kernel`), ``"v2r"`` (the same,
+    capped at 128 registers per thread on CUDA) or ``"auto"`` (:func:`auto_fused_variant`);
+    ``block_dim`` overrides :func:`default_block_dim` on CUDA (a tuning knob)."""
 
     def __init__(self, config: GuidanceConfig, *, block_dim: int | None = None, **kw) -> None:
         super().__init__(config, **kw)
@@ -117,9 +132,7 @@ class FusedRunner(_RunnerBase):
         from .kernels.torch_bridge import to_warp, warp_scalar_type
 
         dev = self.history.device
-        self.variant = config.fused_variant
-        if self.variant == "auto":
-            self.variant = "v1" if dev.type == "cuda" else "v2"
+        self.variant = auto_fused_variant(self.B, dev) if config.fused_variant == "auto" else config.fused_variant
         self.block = default_block_dim(self.N, dev) if block_dim is None else int(block_dim)
         if dev.type != "cuda":
             self.block = 1
@@ -129,7 +142,7 @@ class FusedRunner(_RunnerBase):
         self._box_tensors, self.box_arrays = _warp_boxes(self.boxes)
         B, N, T = self.B, self.N, self.H + self.N
         z = lambda *shape: torch.zeros(*shape, dtype=self.history.dtype, device=dev)
-        if self.variant == "v1":
+        if self.variant in ("v1", "v1r"):
             # X, G, p_ref, d_ref, partial
             self._scratch = (z(B, T, 9), z(B, N, 9), z(B, N, 3), z(B, N), z(B, self.block, 2))
         else:
@@ -140,7 +153,7 @@ class FusedRunner(_RunnerBase):
             # X, terms, fstate, cand (partial depends on K: in _launch)
             self._scratch = (z(B, T, 9), z(B, T, TERM_CHANNELS), z(B, N, 7), i32(B * N, M + 1))
         self.scratch_arrays = [to_warp(t) for t in self._scratch]
-        if self.variant == "v1":
+        if self.variant in ("v1", "v1r"):
             self._static = [self.history.contiguous(), self.mean.contiguous(), self.std.contiguous()]
             self.static_arrays = [to_warp(t) for t in self._static] + list(self.box_arrays)
         else:
@@ -169,8 +182,10 @@ class FusedRunner(_RunnerBase):
             lrs = torch.zeros(max(K, 1), dtype=self._x.dtype, device=self._x.device)
             params = [S(0.0), S(c.margin), S(w_coll), S(w_rot), S(w_vel), S(1.0 / c.traj_dt), S(c.vel_eps),
                       S(c.grad_clip or 0.0), S(c.margin + CULL_LOOKAHEAD)]
-            if self.variant == "v1":
-                from .kernels.guidance import fused_guidance_kernel as kernel
+            if self.variant in ("v1", "v1r"):
+                from .kernels import guidance as kv1
+
+                kernel = kv1.fused_guidance_v1r_kernel if self.variant == "v1r" else kv1.fused_guidance_kernel
             else:
                 from .kernels import guidance_v2 as kv2
 

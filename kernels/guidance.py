@@ -36,6 +36,8 @@ from . import primitives as prim
 __all__ = [
     "block_sync",
     "fused_guidance_kernel",
+    "fused_guidance_v1r_kernel",
+    "V1R_MAX_REGISTERS",
     "compose_trajectory_kernel",
     "clip_scale_kernel",
     "velocity_update_kernel",
@@ -124,8 +126,7 @@ def _frame_gradient(
     return cost, gp, gr
 
 
-@wp.kernel(module="unique")
-def fused_guidance_kernel(
+def _fused_guidance(
     x_t: wp.array3d(dtype=Any),
     v: wp.array3d(dtype=Any),
     history: wp.array3d(dtype=Any),
@@ -261,6 +262,16 @@ def fused_guidance_kernel(
         block_sync()
 
 
+fused_guidance_kernel = wp.kernel(_fused_guidance, name="fused_guidance_kernel", module="unique")
+#: Register cap of :data:`fused_guidance_v1r_kernel` on CUDA: 8 blocks of 64 threads per SM (65536
+#: registers), so up to 8 x SMs trajectories (1056 on a 132-SM H100) run in one wave.
+V1R_MAX_REGISTERS = 128
+#: :data:`fused_guidance_kernel` capped at :data:`V1R_MAX_REGISTERS` registers per thread on CUDA
+#: (spills instead of a second wave at large B); identical to it on CPU.
+fused_guidance_v1r_kernel = wp.kernel(_fused_guidance, name="fused_guidance_v1r_kernel", module="unique",
+                                      cuda_max_registers=V1R_MAX_REGISTERS)
+
+
 @wp.func
 def _denorm9(src: wp.array3d(dtype=Any), b: int, j: int, coef: Any, vel: wp.array3d(dtype=Any), use_vel: bool,
              mean: wp.array(dtype=Any), std: wp.array(dtype=Any)):
@@ -346,14 +357,16 @@ def _register_overloads() -> None:
     for scalar, vec3, mat33, vec9 in ((wp.float32, wp.vec3f, wp.mat33f, prim.vec9f),
                                       (wp.float64, wp.vec3d, wp.mat33d, prim.vec9d)):
         a1, a2, a3 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
-        wp.overload(fused_guidance_kernel, {
+        fused_types = {
             "x_t": a3, "v": a3, "history": a3, "mean": a1, "std": a1,
             "centers": wp.array2d(dtype=vec3), "rotations": wp.array2d(dtype=mat33), "sizes": wp.array2d(dtype=vec3),
             "valid": wp.array2d(dtype=wp.bool), "lrs": a1,
             "coef": scalar, "margin": scalar, "w_coll": scalar, "w_rot": scalar, "w_vel": scalar, "inv_dt": scalar,
             "vel_eps": scalar, "grad_clip": scalar, "cutoff": scalar, "k_vel": int, "block": int,
             "X": a3, "G": a3, "p_ref": a3, "d_ref": a2, "partial": a3, "costs": a2,
-        })
+        }
+        wp.overload(fused_guidance_kernel, fused_types)
+        wp.overload(fused_guidance_v1r_kernel, fused_types)
         wp.overload(compose_trajectory_kernel, {"x_t": a3, "v": a3, "history": a3, "mean": a1, "std": a1, "coef": a1,
                                                 "X": wp.array2d(dtype=vec9)})
         wp.overload(clip_scale_kernel, {"g": a3, "lrs": a1, "it": int, "grad_clip": scalar, "scale": a1})

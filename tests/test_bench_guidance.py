@@ -15,7 +15,8 @@ def test_quick_benchmark_writes_rows_for_every_backend(tmp_path):
     data = json.loads(out.read_text())
     rows = data["rows"]
     assert data["benchmark"] == "guidance" and data["machine"]["device"] == "cpu"
-    assert {r["backend"] for r in rows} == {"fused", "fused[v2]", "fused[v2r]", "tape", "torch"} and {r["B"] for r in rows} == {1, 4}
+    assert {r["backend"] for r in rows} == {"fused", "fused[v1r]", "fused[v2]", "fused[v2r]", "tape", "torch"}
+    assert {r["B"] for r in rows} == {1, 4}
     for r in rows:
         assert r["ms_per_batch"] > 0 and r["ms_per_traj"] == pytest.approx(r["ms_per_batch"] / r["B"])
         assert r["x_faster_than_paper"] == pytest.approx(bench.PAPER_OVERHEAD_S / (r["ms_per_traj"] / 1e3))
@@ -28,8 +29,9 @@ def test_quick_benchmark_on_cuda(tmp_path):
     out = tmp_path / "bench_guidance_cuda.json"
     assert bench.main(["--quick", "--device", "cuda", "--block-dims", "32,64", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert {r["backend"] for r in rows} == {"fused", "fused[v2]", "fused[v2r]", "tape", "torch", "fused[block=32]",
-                                            "fused[block=64]", "fused[v2,block=32]", "fused[v2,block=64]",
+    assert {r["backend"] for r in rows} == {"fused", "fused[v1r]", "fused[v2]", "fused[v2r]", "tape", "torch",
+                                            "fused[block=32]", "fused[block=64]", "fused[v1r,block=32]",
+                                            "fused[v1r,block=64]", "fused[v2,block=32]", "fused[v2,block=64]",
                                             "fused[v2r,block=32]", "fused[v2r,block=64]"}
     assert all(r["step_max_abs_diff_vs_torch"] < 1e-4 for r in rows)
 

@@ -174,5 +174,8 @@ def test_box_sdf_cuda_matches_reference(dtype):
     torch.testing.assert_close(grads[0][0], grads[1][0], atol=tol, rtol=0)
     torch.testing.assert_close(grads[0][1][ok.cuda()], grads[1][1][ok.cuda()], atol=10 * tol, rtol=0)
     if dtype == torch.float64:
-        p = pts.cuda().requires_grad_(True)
-        assert torch.autograd.gradcheck(lambda x: wc.box_sdf(x, b_gpu), (p[:, :8],), eps=1e-6, atol=1e-5)
+        # finite differences only where the SDF is differentiable (feature points sit on kinks)
+        fd_pts = torch.rand(3, 8, 3, generator=generator(10), dtype=torch.float64) * 3 - 1.5
+        assert _away_from_kinks(fd_pts, boxes, tol=1e-4).all()
+        p = fd_pts.cuda().requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda x: wc.box_sdf(x, b_gpu), (p,), eps=1e-6, atol=1e-6)

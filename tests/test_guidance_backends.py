@@ -9,7 +9,7 @@ import torch
 
 from egoflow_warp.geometry import axis_angle_to_matrix
 from egoflow_warp.guidance import Guidance, GuidanceConfig, _prepare_inputs, guide_velocity, resolve_backend
-from egoflow_warp.guidance_backends import FusedRunner, TorchRunner
+from egoflow_warp.guidance_backends import FusedRunner, TapeRunner, TorchRunner
 from egoflow_warp.scene import Boxes
 
 B, H, N, M = 5, 6, 18, 7
@@ -49,7 +49,7 @@ def random_problem(seed: int, dtype=torch.float32, device="cpu", *, shared_boxes
             Affine(cast(norm.mean), cast(norm.std)))
 
 
-FUSED = ("fused", "fused:v2", "fused:v2r")  # backend names of run_all: "fused" is variant v1
+FUSED = ("fused", "fused:v1r", "fused:v2", "fused:v2r")  # backend names of run_all: "fused" is variant v1
 
 
 def run_all(problem, options, backends=(*FUSED, "tape", "torch"), steps=8, dt=0.05, t=0.6, points=None):
@@ -141,7 +141,18 @@ def test_cuda_backends_agree_with_cpu(case):
     first = g.refine_velocity(x_t, v, 0.05, t=0.6)
     again = g.refine_velocity(x_t, v, 0.05, t=0.6)  # graph replay
     assert torch.equal(first, again)
-    torch.testing.assert_close(first, gpu["torch"][0], rtol=1e-5, atol=1e-5)
+    # the same captured tape loop as guide_velocity's (its agreement with torch is checked above)
+    torch.testing.assert_close(first, gpu["tape"][0], rtol=0, atol=1e-7)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("case", ["paper", "clip+cosine+junction"])
+def test_cuda_backends_agree_float64(case):
+    """In float64 the kinks of the paper's cost cannot amplify rounding: every GPU backend equals torch."""
+    gpu = run_all(random_problem(6, dtype=torch.float64, device="cuda"), CASES[case])
+    for backend in (*FUSED, "tape"):
+        torch.testing.assert_close(gpu[backend][0], gpu["torch"][0], rtol=1e-10, atol=1e-10, msg=backend)
+        torch.testing.assert_close(gpu[backend][1], gpu["torch"][1], rtol=1e-10, atol=1e-10, msg=backend)
 
 
 def test_fused_variant_is_validated():
@@ -150,26 +161,29 @@ def test_fused_variant_is_validated():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("variant", ["v1", "v2", "v2r"])
+@pytest.mark.parametrize("variant", ["v1", "v1r", "v2", "v2r"])
 @pytest.mark.parametrize("block_dim", [8, 64, 128])  # 32: the CUDA benchmark test
 @pytest.mark.parametrize("case", ["paper", "clip+cosine+junction"])
 def test_cuda_fused_block_dims_agree_with_torch(variant, block_dim, case):
     """Every fused variant at every block size the benchmark may choose (8 < N: frames strided over
-    the threads, and K + 1 > 8 cost sums strided too) against the torch reference on the GPU."""
-    x_t, v, boxes, hist, norm = random_problem(7, device="cuda")
-    options = {"lr": 0.02, **CASES[case]}
-    cfg = GuidanceConfig(steps=10, backend="fused", fused_variant=variant, **options)
-    history, mean, std, boxes, _ = _prepare_inputs(x_t, v, boxes, hist, norm, None)
-    kw = dict(B=x_t.shape[0], N=x_t.shape[1], history=history, mean=mean, std=std, boxes=boxes, object_points=None)
-    lrs = [options["lr"] * (1.0 - 0.05 * k) for k in range(cfg.steps)]
-    fused = FusedRunner(cfg, block_dim=block_dim, **kw)
-    assert fused.block == block_dim and fused.variant == variant
-    v_ref, c_ref = TorchRunner(cfg, **kw).run(x_t, v, 0.05, lrs)
-    for _ in range(2):  # the recorded launch is replayed with the same buffers
-        v_new, costs = fused.run(x_t, v, 0.05, lrs)
-        torch.testing.assert_close(v_new, v_ref, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(costs, c_ref, rtol=1e-5, atol=1e-5)
-    assert float((c_ref[:, 0] - c_ref[:, -1]).max()) > 0
+    the threads, and K + 1 > 8 cost sums strided too): in float64 equal to the torch reference on the
+    GPU, in float32 to the tape path to 1e-5 (the paper's kinked cost lets float32 rounding of
+    different summation orders grow over the steps, so float32 torch is not a 1e-5 oracle there)."""
+    for dtype, oracle, tol in ((torch.float64, TorchRunner, 1e-10), (torch.float32, TapeRunner, 1e-5)):
+        x_t, v, boxes, hist, norm = random_problem(7, dtype=dtype, device="cuda")
+        options = {"lr": 0.02, **CASES[case]}
+        cfg = GuidanceConfig(steps=10, backend="fused", fused_variant=variant, **options)
+        history, mean, std, boxes, _ = _prepare_inputs(x_t, v, boxes, hist, norm, None)
+        kw = dict(B=x_t.shape[0], N=x_t.shape[1], history=history, mean=mean, std=std, boxes=boxes, object_points=None)
+        lrs = [options["lr"] * (1.0 - 0.05 * k) for k in range(cfg.steps)]
+        fused = FusedRunner(cfg, block_dim=block_dim, **kw)
+        assert fused.block == block_dim and fused.variant == variant
+        v_ref, c_ref = oracle(cfg, **kw).run(x_t, v, 0.05, lrs)
+        for _ in range(2):  # the recorded launch is replayed with the same buffers
+            v_new, costs = fused.run(x_t, v, 0.05, lrs)
+            torch.testing.assert_close(v_new, v_ref, rtol=tol, atol=tol, msg=f"{dtype} vs {oracle.__name__}")
+            torch.testing.assert_close(costs, c_ref, rtol=tol, atol=tol, msg=f"{dtype} vs {oracle.__name__}")
+        assert float((c_ref[:, 0] - c_ref[:, -1]).max()) > 0
 
 
 def test_v2_candidate_lists_are_rebuilt_when_frames_move_far():
@@ -204,3 +218,15 @@ def test_tape_graph_replay_with_new_inputs_matches_fused():
         v_new = v + 0.1 * call * torch.randn(v.shape, generator=g)
         torch.testing.assert_close(tape.refine_velocity(x_new, v_new, 0.05), fused.refine_velocity(x_new, v_new, 0.05),
                                    atol=1e-5, rtol=0)
+
+
+def test_auto_fused_variant_follows_the_measured_choice():
+    from egoflow_warp.guidance_backends import CUDA_V2_MAX_BATCH, auto_fused_variant
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert [auto_fused_variant(b, cpu) for b in (1, 4096)] == ["v2", "v2"]
+    assert [auto_fused_variant(b, cuda) for b in (1, CUDA_V2_MAX_BATCH, CUDA_V2_MAX_BATCH + 1)] == ["v2", "v2", "v1"]
+    x_t, v, boxes, hist, norm = random_problem(12)
+    g = Guidance(boxes, GuidanceConfig(steps=2, lr=0.02), history=hist, normalizer=norm)
+    g.refine_velocity(x_t, v, 0.05)
+    assert [r.variant for r in g._runners.values()] == ["v2"]

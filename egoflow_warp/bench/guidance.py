@@ -13,7 +13,8 @@ reference: after one guidance step (``step_...``: rounding-level) and at the end
 differences (the run is chaotic, see ``GuidanceConfig.vel_eps``), so the final difference is
 large for every pair of implementations; on CPU fused and tape are bitwise equal. The fused
 backend is timed once per kernel variant (``--fused-variants``, ``GuidanceConfig.fused_variant``:
-rows ``fused`` = v1, ``fused[v2]``, ``fused[v2r]``) and, on CUDA, per ``--block-dims`` entry.
+rows ``fused`` = v1, ``fused[v1r]``, ``fused[v2]``, ``fused[v2r]``, ``fused[auto]``) and, on CUDA, per
+``--block-dims`` entry.
 
     python -m egoflow_warp.bench guidance                   # CPU: B in {1, 16, 64}
     python -m egoflow_warp.bench guidance --device cuda     # GPU: B in {1, 16, 256, 1024}
@@ -120,7 +121,7 @@ def _first_step(problem, backend: str, H: int, block_dim: int | None = None, fus
 
 
 def _row_name(backend: str, block_dim: int | None, fused_variant: str) -> str:
-    """``fused`` / ``fused[block=64]`` (kernel v1), ``fused[v2]`` / ``fused[v2,block=64]`` (and v2r); others as is."""
+    """``fused`` / ``fused[block=64]`` (kernel v1), ``fused[v2]`` / ``fused[v2,block=64]`` (and v1r, v2r, auto); others as is."""
     if backend != "fused":
         return backend
     tags = ([] if fused_variant == "v1" else [fused_variant]) + ([] if block_dim is None else [f"block={block_dim}"])
