@@ -41,7 +41,7 @@ once per inner step, two barriers per step, per-frame box candidate lists), and 
 SM; identical on CPU). ``"auto"`` (default) takes the fastest *measured* one
 (:func:`egoflow_warp.guidance_backends.auto_fused_variant`): v2 on CPU (1.5-1.9x faster than v1
 on the 2-core CPU, bitwise the same result); on an H100 v2 up to 256 trajectories (1.3x faster
-at B=1) and v1 above (1.5x faster than v2 at B=1024).
+than v1 at B=1) and v1r above (26.7 ms at B=1024, vs 31.6 ms for v1 and 47.0 ms for v2).
 """
 
 from __future__ import annotations

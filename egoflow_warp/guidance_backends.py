@@ -101,18 +101,19 @@ def _packed_boxes(tensors) -> torch.Tensor:
     return torch.cat([center, size, rotation.flatten(-2), valid.to(center.dtype)[..., None]], -1).contiguous()
 
 
-#: largest batch for which ``fused_variant="auto"`` picks v2 on CUDA (H100, 20 x 50 steps, T=80,
-#: M=50: v2 11.4 / 15.0 / 19.1 ms vs v1 15.1 / 18.7 / 20.4 ms at B = 1 / 16 / 256, but 47.1 vs
-#: 31.3 ms at B = 1024)
+#: largest batch for which ``fused_variant="auto"`` picks v2 on CUDA. Measured on an H100 (20 x 50
+#: steps, T=80, M=50, 64 threads per trajectory): v2 11.4 / 15.0 / 19.1 ms vs v1 15.1 / 18.7 /
+#: 20.4 ms at B = 1 / 16 / 256; at B = 1024 v1r 26.7 ms, v1 31.6 ms, v2 47.0 ms (v1r 21.0 ms at 256).
 CUDA_V2_MAX_BATCH = 256
 
 
 def auto_fused_variant(batch: int, device: torch.device) -> str:
     """The fused kernel ``fused_variant="auto"`` runs: v2 on CPU (1.5-1.9x faster than v1 there,
-    bitwise the same result); on CUDA v2 up to :data:`CUDA_V2_MAX_BATCH` trajectories, v1 above."""
+    bitwise the same result); on CUDA v2 up to :data:`CUDA_V2_MAX_BATCH` trajectories, v1r above
+    (its register cap keeps 8 blocks per SM, so ~1000 trajectories run in one wave)."""
     if device.type != "cuda":
         return "v2"
-    return "v2" if batch <= CUDA_V2_MAX_BATCH else "v1"
+    return "v2" if batch <= CUDA_V2_MAX_BATCH else "v1r"
 
 
 class FusedRunner(_RunnerBase):

@@ -225,7 +225,7 @@ def test_auto_fused_variant_follows_the_measured_choice():
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert [auto_fused_variant(b, cpu) for b in (1, 4096)] == ["v2", "v2"]
-    assert [auto_fused_variant(b, cuda) for b in (1, CUDA_V2_MAX_BATCH, CUDA_V2_MAX_BATCH + 1)] == ["v2", "v2", "v1"]
+    assert [auto_fused_variant(b, cuda) for b in (1, CUDA_V2_MAX_BATCH, CUDA_V2_MAX_BATCH + 1)] == ["v2", "v2", "v1r"]
     x_t, v, boxes, hist, norm = random_problem(12)
     g = Guidance(boxes, GuidanceConfig(steps=2, lr=0.02), history=hist, normalizer=norm)
     g.refine_velocity(x_t, v, 0.05)
