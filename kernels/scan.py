@@ -40,6 +40,7 @@ from .tape_utils import accumulate_into, active_tape
 __all__ = [
     "BACKWARD_IMPLS",
     "FORWARD_IMPLS",
+    "checkpoint_shape",
     "choose_backward_impl",
     "choose_chunk_len",
     "choose_forward_impl",
@@ -94,12 +95,26 @@ def choose_chunk_len(batch: int, dim: int, n_state: int, length: int, device) ->
     return max(1, -(-length // n_chunks))
 
 
+def checkpoint_shape(batch: int, length: int, n_state: int, dim: int) -> tuple[int, int, int, int]:
+    """Shape of ``h_ckpt``, the state before every ``WINDOW``-step window: ``(batch, ceil(L / WINDOW), N, dim)``."""
+    return (batch, -(-length // WINDOW), n_state, dim)
+
+
+def _check_checkpoints(h_ckpt: wp.array | None, u: wp.array, A: wp.array) -> None:
+    if h_ckpt is not None:
+        batch, length, dim = u.shape
+        expected = checkpoint_shape(batch, length, A.shape[1], dim)
+        if tuple(h_ckpt.shape) != expected:
+            raise ValueError(f"h_ckpt: expected shape {expected}, got {tuple(h_ckpt.shape)}")
+
+
 def choose_backward_impl(device) -> str:
     """The backward variant used when none is forced: ``"lane"`` on CPU, ``"windows"`` on CUDA.
 
-    On CPU (one thread per launch) the single reverse sweep does the least work (about 2.5x less
-    than the windows schedule, which recomputes every window twice for its two reductions); on a GPU
-    its atomics into ``dB``/``dC`` contend across all channels, so the windows schedule is used.
+    On CPU (one thread per launch) the single reverse sweep does the least work (its backward
+    took 2.3x less time than the windows schedule's at (2, 64, 256, 80) on a 2-core EPYC: the
+    windows recompute every window once for each of their two reductions); on a GPU its atomics
+    into ``dB``/``dC`` contend across all channels, so the windows schedule is used.
     """
     return "lane" if wp.get_device(device).is_cpu else "windows"
 
@@ -196,8 +211,9 @@ def selective_scan_forward(
     """
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
-    taped = {name: a for name, a in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z),
-                                     ("delta_bias", delta_bias)) if a is not None and a.requires_grad}
+    inputs = {name: a for name, a in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z),
+                                      ("delta_bias", delta_bias)) if a is not None}
+    taped = {name: a for name, a in inputs.items() if a.requires_grad}
     tape = active_tape(tape) if taped else None
     if tape is not None:
         if not (y.requires_grad or (last_state is not None and last_state.requires_grad)):
@@ -209,16 +225,14 @@ def selective_scan_forward(
         if z is not None and y_pre is None:
             y_pre = wp.empty((batch, length, dim), dtype=dtype, device=device)
         if h_ckpt is None:
-            h_ckpt = wp.empty((batch, -(-length // WINDOW), A.shape[1], dim), dtype=dtype, device=device)
+            h_ckpt = wp.empty(checkpoint_shape(batch, length, A.shape[1], dim), dtype=dtype, device=device)
     _forward(u, delta, A, B, C, y, D=D, z=z, delta_bias=delta_bias, delta_softplus=delta_softplus, dt=dt,
              y_pre=y_pre, last_state=last_state, h_ckpt=h_ckpt, chunk_len=chunk_len, impl=impl)
     if tape is None:
         return
 
     def backward() -> None:
-        grads = {name: wp.empty(a.shape, dtype=dtype, device=device) for name, a in
-                 (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z), ("delta_bias", delta_bias))
-                 if a is not None}
+        grads = {name: wp.empty(a.shape, dtype=dtype, device=device) for name, a in inputs.items()}
         dy = y.grad if y.requires_grad else wp.zeros(y.shape, dtype=dtype, device=device)
         dlast = last_state.grad if last_state is not None and last_state.requires_grad else None
         selective_scan_backward(
@@ -239,9 +253,7 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
-    n_win = -(-length // WINDOW)
-    if h_ckpt is not None and tuple(h_ckpt.shape) != (batch, n_win, n_state, dim):
-        raise ValueError(f"h_ckpt: expected shape {(batch, n_win, n_state, dim)}, got {tuple(h_ckpt.shape)}")
+    _check_checkpoints(h_ckpt, u, A)
     ckpt, want_ckpt = _or_empty(h_ckpt, 4, dtype, device)
     if impl is None:
         impl = choose_forward_impl(batch, dim, n_state, length, device)
@@ -373,12 +385,12 @@ def selective_scan_backward(
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
-    n_win = -(-length // WINDOW)
+    ckpt_shape = checkpoint_shape(batch, length, n_state, dim)
+    n_win = ckpt_shape[1]
     impl = choose_backward_impl(device) if impl is None else impl
     if impl not in BACKWARD_IMPLS:
         raise ValueError(f"impl: expected one of {BACKWARD_IMPLS} or None, got {impl!r}")
-    if h_ckpt is not None and tuple(h_ckpt.shape) != (batch, n_win, n_state, dim):
-        raise ValueError(f"h_ckpt: expected shape {(batch, n_win, n_state, dim)}, got {tuple(h_ckpt.shape)}")
+    _check_checkpoints(h_ckpt, u, A)
     e1 = _empty_like_dims(1, dtype, device)
 
     has_z = int(z is not None)
@@ -395,16 +407,16 @@ def selective_scan_backward(
             a.zero_()
     n_groups = -(-n_state // STATE_GROUP)
     want_q = int(impl != "lane")
-    carry_a = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device)
-    q_in = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device) if want_q else _empty_like_dims(4, dtype, device)
+    q_in = wp.empty(ckpt_shape, dtype=dtype, device=device) if want_q else _empty_like_dims(4, dtype, device)
     need_h = int(h_ckpt is None)
-    h_start = wp.empty((batch, n_win, n_state, dim), dtype=dtype, device=device) if need_h else h_ckpt
+    h_start = wp.empty(ckpt_shape, dtype=dtype, device=device) if need_h else h_ckpt
     if need_h or want_q:
+        carry_a = wp.empty(ckpt_shape, dtype=dtype, device=device)
         _launch(window_carries, dim=(batch, n_groups, n_win, dim),
                 inputs=[u, dt, A, B, C, g, carry_a, h_start, q_in, need_h, want_q], device=device)
         _launch(chunk_combine, dim=(batch, n_state, dim),
                 inputs=[carry_a, h_start, need_h, q_in, want_q, q_end, has_q_end], device=device)
-    del carry_a
+        del carry_a
 
     if impl == "lane":
         for a in (du, ddelta, dB, dC):

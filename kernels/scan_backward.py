@@ -14,8 +14,9 @@ With ``g[t] = dL/dy_pre[t]`` (``dy * silu(z)``), the adjoint of the state is the
 
 Memory: recompute, not store.  Storing every ``h[t]`` would take ``batch*dim*N*L`` values (4 GB
 in float32 at EgoFlow's (32, 1536, 256, 80)); instead the state and its adjoint are checkpointed
-every ``WINDOW`` steps (1/16 of that; three such arrays live during the backward), found by
-the same chunked scan as the forward (:data:`window_carries` +
+every ``WINDOW`` steps (1/16 of that; three such arrays live during the backward). The state
+checkpoints are saved by the forward when given ``h_ckpt`` (else recomputed), the adjoint ones are
+found by the same chunked scan as the forward (:data:`window_carries` +
 :data:`~.scan_forward.chunk_combine`, parallel over time), and each window's 16 steps are
 recomputed in registers.  Two reduction kernels then walk the windows:
 :data:`reduce_over_states` (one thread per (b, window, d), loop over n: du, ddelta, dA, dD,

@@ -137,7 +137,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, chunk_size, forward_impl, backward_impl):
-        from .scan import WINDOW, selective_scan_forward
+        from .scan import checkpoint_shape, selective_scan_forward
 
         u, delta, z = _time_major(u), _time_major(delta), _time_major(z)  # (B, L, D)
         A, B, C = A.contiguous(), B.contiguous(), C.contiguous()
@@ -148,7 +148,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
         y_pre = torch.empty_like(u) if z is not None else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
         # the state before every WINDOW steps (1/16 of all states), kept only when a backward will run
-        h_ckpt = u.new_empty(batch, -(-length // WINDOW), A.shape[1], dim) if any(ctx.needs_input_grad) else None
+        h_ckpt = u.new_empty(checkpoint_shape(batch, length, A.shape[1], dim)) if any(ctx.needs_input_grad) else None
         with launch_stream(u):
             selective_scan_forward(
                 to_warp(u), to_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),

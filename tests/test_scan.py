@@ -434,3 +434,20 @@ def test_raw_backward_with_and_without_saved_checkpoints(forward_impl, chunk, ba
         for name, g, r in zip(names, grads, ref):
             g = g.transpose(1, 2) if name in ("u", "delta", "z") else g
             assert_close(g, r, rtol=1e-10, atol=1e-12, what=f"{forward_impl}/{backward_impl} d{name}")
+
+
+def test_raw_entry_points_reject_wrong_checkpoint_shape():
+    from egoflow_warp.kernels import selective_scan_backward, selective_scan_forward
+    from egoflow_warp.kernels.scan import checkpoint_shape
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    tensors, _, _ = make_inputs(1, 3, 4, 20, seed=5)
+    u, delta = (tensors[k].transpose(1, 2).contiguous() for k in ("u", "delta"))
+    A, B, C = (tensors[k] for k in ("A", "B", "C"))
+    assert checkpoint_shape(1, 20, 4, 3) == (1, 2, 4, 3)
+    bad = to_warp(torch.zeros(1, 1, 4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"^h_ckpt: expected shape \(1, 2, 4, 3\)"):
+        selective_scan_forward(*(to_warp(t) for t in (u, delta, A, B, C)), to_warp(torch.empty_like(u)), h_ckpt=bad)
+    grads = [to_warp(torch.empty_like(t)) for t in (u, u, A, B, C)]
+    with pytest.raises(ValueError, match="^h_ckpt"):
+        selective_scan_backward(to_warp(u), *(to_warp(t) for t in (u, delta, delta, A, B, C)), *grads, h_ckpt=bad)
