@@ -49,7 +49,7 @@ import warp as wp
 
 from .scan_forward import WINDOW, sigmoid, softplus
 
-__all__ = ["CHANNELS", "CHUNK", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "staged_row", "step_size",
+__all__ = ["CHANNELS", "CHUNK", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "shared_get4", "shared_put", "staged_row", "step_size",
            "thread_layout", "threads_per_block", "tiled_forward"]
 
 # hand-written adjoints only (the backward kernels): no generated adjoint code
@@ -67,6 +67,14 @@ MAX_WARPS = wp.constant(8)
 MAX_ROWS = wp.constant(int(MAX_WARPS) * int(STATES))
 # each thread stages one B and one C value a chunk: a warp's STATES rows x CHUNK steps are its 32 lanes
 assert int(STATES) * int(CHUNK) == 32
+# a thread's states at one step are read as one 4-vector (shared_get4)
+assert int(STATES) == 4
+#: flat sizes of the forward's shared buffers: [step, channel], [step, state row], [warp, step, channel]
+CHUNK_CHANNELS = wp.constant(int(CHUNK) * int(CHANNELS))
+#: flat size of the B and C buffers, [step, state row], of both tiled kernels (a backward window; the
+#: forward uses its first CHUNK steps)
+STATE_ROWS = wp.constant(int(WINDOW) * int(MAX_ROWS))
+WARP_CHUNK_CHANNELS = wp.constant(int(MAX_WARPS) * int(CHUNK) * int(CHANNELS))
 #: ``log2(e)``: ``exp(x) = exp2(x * LOG2E)``
 LOG2E = 1.4426950408889634
 
@@ -106,6 +114,51 @@ def threads_per_block() -> int:
 @wp.func_native("WP_TILE_SYNC();")
 def block_sync():
     """Barrier over the block (``__syncthreads`` on CUDA; a fiber switch on CPU)."""
+    ...
+
+
+@wp.func_native("t.data.ptr[i] = v;")
+def shared_put(t: Any, i: int, v: wp.float32):
+    """``t[i] = v`` into a 1-D shared tile **without** the block barrier that Warp's ``t[i] = v`` issues.
+
+    (Warp synchronises the block after every element store into a shared tile: in a loop that is
+    a ``__syncthreads`` per store, 14 a chunk in the previous forward.)  The kernels place their own
+    :func:`block_sync` between the phases that write and read a buffer.
+    """
+    ...
+
+
+@wp.func_native("t.data.ptr[i] = v;")
+def shared_put(t: Any, i: int, v: wp.float64):  # noqa: F811 (float64 overload)
+    """Float64 overload of :func:`shared_put`."""
+    ...
+
+
+_GET4 = """
+#if defined(__CUDA_ARCH__)
+    const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);  // {n} x 128-bit shared load
+    {loads}
+#else
+    const wp::{T}* p = t.data.ptr + i;
+    return wp::vec_t<4, wp::{T}>(p[0], p[1], p[2], p[3]);
+#endif
+"""
+_GET4_F32 = _GET4.format(vec="float4", n=1, T="float32", loads="const float4 v = p[0]; return wp::vec_t<4, wp::float32>(v.x, v.y, v.z, v.w);")
+_GET4_F64 = _GET4.format(vec="double2", n=2, T="float64",
+                         loads="const double2 v0 = p[0], v1 = p[1]; return wp::vec_t<4, wp::float64>(v0.x, v0.y, v1.x, v1.y);")
+
+
+# (a native function with a generic tile argument cannot declare a return type: the B/C buffers of both
+# kernels therefore share one shape, STATE_ROWS, and these overloads are concrete)
+@wp.func_native(_GET4_F32)
+def shared_get4(t: wp.tile(dtype=wp.float32, shape=(int(STATE_ROWS),)), i: int) -> wp.vec4f:
+    """``t[i : i + 4]`` of a B/C buffer as one 128-bit load (``i`` a multiple of 4): a thread's 4 states at a step."""
+    ...
+
+
+@wp.func_native(_GET4_F64)
+def shared_get4(t: wp.tile(dtype=wp.float64, shape=(int(STATE_ROWS),)), i: int) -> wp.vec4d:  # noqa: F811
+    """Float64 overload of :func:`shared_get4` (two 128-bit loads)."""
     ...
 
 
@@ -188,11 +241,13 @@ def tiled_forward(
             a[k] = A[dc, n0 + k] * u.dtype(LOG2E)
     bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
-    sdt = wp.tile_zeros(shape=(CHUNK, CHANNELS), dtype=u.dtype, storage="shared")  # dt
-    sdu = wp.tile_zeros(shape=(CHUNK, CHANNELS), dtype=u.dtype, storage="shared")  # dt * u
-    sB = wp.tile_zeros(shape=(MAX_ROWS, CHUNK), dtype=u.dtype, storage="shared")  # B rows of the block's states
-    sC = wp.tile_zeros(shape=(MAX_ROWS, CHUNK), dtype=u.dtype, storage="shared")
-    red = wp.tile_zeros(shape=(MAX_WARPS, CHUNK, CHANNELS), dtype=u.dtype, storage="shared")  # per-warp sums of C h
+    # shared buffers, flat: [step, channel] (dt, dt * u), [step, state row] (B, C: a thread's 4 states
+    # are one 128-bit load), [warp, step, channel] (per-warp sums of C h)
+    sdt = wp.tile_zeros(shape=(CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
+    sdu = wp.tile_zeros(shape=(CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
+    sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+    sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+    red = wp.tile_zeros(shape=(WARP_CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
     # registers: the raw inputs of the next chunk (prefetched), and u / z of the current one
     rd = wp.vector(dtype=u.dtype, length=CHUNK)
     ru = wp.vector(dtype=u.dtype, length=CHUNK)
@@ -223,12 +278,12 @@ def tiled_forward(
                 dtv = zero
                 if t0 + i < L:
                     dtv = step_size(rd[j] + bias, use_softplus)
-                sdt[i, c] = dtv
-                sdu[i, c] = dtv * ru[j]
+                shared_put(sdt, i * CHANNELS + c, dtv)
+                shared_put(sdu, i * CHANNELS + c, dtv * ru[j])
                 cu[j] = ru[j]
                 cz[j] = rz[j]
-        sB[g * STATES + kb, ib] = rb
-        sC[g * STATES + kb, ib] = rc
+        shared_put(sB, ib * MAX_ROWS + g * STATES + kb, rb)
+        shared_put(sC, ib * MAX_ROWS + g * STATES + kb, rc)
         block_sync()
         # prefetch chunk t0 + CHUNK: in flight during the steps below
         t1 = t0 + CHUNK
@@ -245,14 +300,16 @@ def tiled_forward(
             rb = Bm[b, nbc, t1 + ib]
             rc = Cm[b, nbc, t1 + ib]
         for i in range(CHUNK):
-            dtv = sdt[i, c]
-            duv = sdu[i, c]
+            dtv = sdt[i * CHANNELS + c]
+            duv = sdu[i * CHANNELS + c]
+            bv = shared_get4(sB, i * MAX_ROWS + g * STATES)
+            cv = shared_get4(sC, i * MAX_ROWS + g * STATES)
             s = zero
             for k in range(STATES):
-                hk = exp2(dtv * a[k]) * h[k] + duv * sB[g * STATES + k, i]
+                hk = exp2(dtv * a[k]) * h[k] + duv * bv[k]
                 h[k] = hk
-                s += sC[g * STATES + k, i] * hk
-            red[g, i, c] = s
+                s += cv[k] * hk
+            shared_put(red, (g * CHUNK + i) * CHANNELS + c, s)
         block_sync()
         # the rows this warp staged: sum over the warps, skip term, gate, one store each
         for j in range(CHUNK):
@@ -261,7 +318,7 @@ def tiled_forward(
                 s = zero
                 for w in range(MAX_WARPS):
                     if w < groups:
-                        s += red[w, i, c]
+                        s += red[(w * CHUNK + i) * CHANNELS + c]
                 if direct != 0:
                     yv = s + skip * cu[j]
                     if want_pre != 0:

@@ -44,16 +44,19 @@ from .scan_gpu import (
     LOG2E,
     MAX_ROWS,
     MAX_WARPS,
+    STATE_ROWS,
     STATES,
     block_sync,
     exp2,
     load_or_zero,
+    shared_get4,
+    shared_put,
     staged_row,
     step_size,
     thread_layout,
 )
 
-__all__ = ["LN2", "lane_sums", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
+__all__ = ["LN2", "row_sum", "warp_sync", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -61,62 +64,68 @@ wp.set_module_options({"enable_backward": False})
 PIECE = wp.constant(4)
 #: pieces per window
 PIECES = wp.constant(int(WINDOW) // int(PIECE))
-#: values a thread keeps for one piece's reverse steps
+#: values a thread keeps for one piece's reverse steps: exp(dt A) of each step, and the states
 REPLAY = wp.constant(int(PIECE) * int(STATES))
+REPLAY_STATES = wp.constant((int(PIECE) + 1) * int(STATES))
+#: the channel-sum buffer of a warp: a piece's dB and dC terms, row ``step * 8 + value`` (4 dB terms,
+#: then 4 dC terms), one column per lane, rows padded to SUM_STRIDE (a multiple of 4 for 128-bit loads;
+#: 36 makes the 8 lanes of each quarter-warp read distinct banks)
+SUM_STRIDE = wp.constant(36)
+SUM_ROWS = wp.constant(int(PIECE) * 8)
+SUM_BUFFER = wp.constant(int(MAX_WARPS) * int(PIECE) * 8 * 36)
+#: flat sizes of the shared buffers: [step, channel] and [warp, step, channel] over a window
+WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
+WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
 LN2 = 0.6931471805599453
 
-_LANE_SUMS = """
+_ROW_SUM = """
+    // the {n} values of one row of the channel-sum buffer, t[i .. i + {n}) (i a multiple of 4)
 #if defined(__CUDA_ARCH__)
-    // transposing butterfly: after the rounds of offset 16, 8 and 4 lane l holds, summed over the
-    // lanes that differ from it in bits 4..2, value (l >> 2) & 7; offsets 2 and 1 finish the sum
-    const unsigned full = 0xffffffffu;
-    const int lane = threadIdx.x & 31;
-    T w[4], x[2];
-    const bool up16 = lane & 16;
-    for (int j = 0; j < 4; ++j) {
-        const T send = up16 ? v[j] : v[j + 4];
-        w[j] = (up16 ? v[j + 4] : v[j]) + __shfl_xor_sync(full, send, 16);
-    }
-    const bool up8 = lane & 8;
-    for (int j = 0; j < 2; ++j) {
-        const T send = up8 ? w[j] : w[j + 2];
-        x[j] = (up8 ? w[j + 2] : w[j]) + __shfl_xor_sync(full, send, 8);
-    }
-    const bool up4 = lane & 4;
-    T r = (up4 ? x[1] : x[0]) + __shfl_xor_sync(full, up4 ? x[0] : x[1], 4);
-    r += __shfl_xor_sync(full, r, 2);
-    r += __shfl_xor_sync(full, r, 1);
-    return r;
+    const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);  // 128-bit shared loads
+    {T} s0 = 0, s1 = 0;
+    #pragma unroll
+    for (int m = 0; m < {nv}; m += 2) {{
+        const {vec} x = p[m], y = p[m + 1];
+        s0 += {sum_x};
+        s1 += {sum_y};
+    }}
+    return s0 + s1;
 #else
-    // CPU fibers: the lanes of a block run in turn on one thread; exchange through memory
-    static T scratch[1024 * 8];
-    const int tid = WP_TILE_THREAD_IDX;
-    for (int j = 0; j < 8; ++j)
-        scratch[tid * 8 + j] = v[j];
-    WP_TILE_SYNC();
-    const int base = tid & ~31;
-    const int j = (tid >> 2) & 7;
-    T s = 0;
-    for (int l = 0; l < 32; ++l)
-        s += scratch[(base + l) * 8 + j];
-    WP_TILE_SYNC();
+    {T} s = 0;
+    for (int m = 0; m < {n}; ++m)
+        s += t.data.ptr[i + m];
     return s;
 #endif
 """
+_ROW_SUM_F32 = _ROW_SUM.format(n=32, nv=8, vec="float4", T="wp::float32", sum_x="(x.x + x.y) + (x.z + x.w)",
+                               sum_y="(y.x + y.y) + (y.z + y.w)")
+_ROW_SUM_F64 = _ROW_SUM.format(n=32, nv=16, vec="double2", T="wp::float64", sum_x="x.x + x.y", sum_y="y.x + y.y")
 
 
-@wp.func_native(_LANE_SUMS.replace("T ", "wp::float32 "))
-def lane_sums(v: wp.types.vector(length=8, dtype=wp.float32)) -> wp.float32:
-    """Sum of ``v[(lane >> 2) & 7]`` over the 32 lanes of the calling warp (every lane must call it)."""
+@wp.func_native(_ROW_SUM_F32)
+def row_sum(t: wp.tile(dtype=wp.float32, shape=(int(SUM_BUFFER),)), i: int) -> wp.float32:
+    """Sum of the 32 lanes' values in row ``i / SUM_STRIDE`` of the channel-sum buffer (8 128-bit loads)."""
     ...
 
 
-@wp.func_native(_LANE_SUMS.replace("T ", "wp::float64 "))
-def lane_sums(v: wp.types.vector(length=8, dtype=wp.float64)) -> wp.float64:  # noqa: F811 (float64 overload)
-    """Float64 overload of :func:`lane_sums`."""
+@wp.func_native(_ROW_SUM_F64)
+def row_sum(t: wp.tile(dtype=wp.float64, shape=(int(SUM_BUFFER),)), i: int) -> wp.float64:  # noqa: F811
+    """Float64 overload of :func:`row_sum`."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    __syncwarp();
+#else
+    WP_TILE_SYNC();  // CPU fibers: the lanes of a warp run in turn; every thread of the block calls this
+#endif
+""")
+def warp_sync():
+    """Barrier over the calling warp (on CPU over the block: every thread must call it)."""
     ...
 
 
@@ -142,12 +151,13 @@ def silu(z: Any):
 
 @wp.func
 def advance(h: Any, a: Any, sdt: Any, sdu: Any, sB: Any, g: int, c: int, r0: int):
-    """The states after the ``PIECE`` steps of rows ``r0 ...`` of a window's shared tiles, from ``h``."""
+    """The states after the ``PIECE`` steps of rows ``r0 ...`` of a window's shared buffers, from ``h``."""
     for i in range(PIECE):
-        dtv = sdt[r0 + i, c]
-        duv = sdu[r0 + i, c]
+        dtv = sdt[(r0 + i) * CHANNELS + c]
+        duv = sdu[(r0 + i) * CHANNELS + c]
+        bv = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
         for k in range(STATES):
-            h[k] = exp2(dtv * a[k]) * h[k] + duv * sB[g * STATES + k, r0 + i]
+            h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
     return h
 
 
@@ -201,26 +211,29 @@ def tiled_backward(
                 q[k] = q_end[b, dc, n0 + k]
     bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
-    sdt = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt
-    sdu = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt * u
-    sg = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dy * silu(z)
-    sB = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
-    sC = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
-    red1 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
-    red2 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
-    # registers: what the finish of the current window needs
-    cu = wp.vector(dtype=u.dtype, length=WINDOW)
-    craw = wp.vector(dtype=u.dtype, length=WINDOW)
-    cg = wp.vector(dtype=u.dtype, length=WINDOW)
+    # shared buffers, flat: [step, channel] (dt, dt * u, g = dy * silu(z), u, delta + bias: what the
+    # window's steps and its finish read), [step, state row] (B, C: a thread's 4 states are one 128-bit
+    # load), [warp, step, channel] (per-warp sums over the states)
+    sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    su = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    sraw = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+    sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+    red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
+    red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+    xs = wp.tile_zeros(shape=(SUM_BUFFER,), dtype=u.dtype, storage="shared")  # per warp: a piece's dB / dC terms
+    xbase = g * SUM_ROWS * SUM_STRIDE
     dD_acc = zero
     dbias_acc = zero
     n_win = (L + WINDOW - 1) // WINDOW
     for wi in range(n_win):
         w = n_win - 1 - wi
         t0 = w * WINDOW
-        # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), B, C; the loads are independent
-        # of each other, so one memory latency a window (and the block's other warps, and the SM's other
-        # block, compute meanwhile: a window is ~45 instructions x 64 state-steps a thread)
+        # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), u, delta + bias, B, C; the loads
+        # are independent of each other, so one memory latency a window (the block's other warps, and the
+        # SM's other block, compute meanwhile)
         for j in range(WINDOW):
             i = staged_row(j, g, groups, WINDOW)
             if i >= 0:
@@ -239,12 +252,11 @@ def tiled_backward(
                         gv = dyv * silu(zv)
                         if sblock == 0 and direct != 0:  # else backward_prepare writes dz
                             dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
-                sdt[i, c] = dtv
-                sdu[i, c] = dtv * uv
-                sg[i, c] = gv
-                cu[j] = uv
-                craw[j] = raw
-                cg[j] = gv
+                shared_put(sdt, i * CHANNELS + c, dtv)
+                shared_put(sdu, i * CHANNELS + c, dtv * uv)
+                shared_put(sg, i * CHANNELS + c, gv)
+                shared_put(su, i * CHANNELS + c, uv)
+                shared_put(sraw, i * CHANNELS + c, raw)
         rb0 = zero
         rb1 = zero
         rc0 = zero
@@ -256,10 +268,11 @@ def tiled_backward(
             if t0 + ib + 8 < L:
                 rb1 = Bm[b, nbc, t0 + ib + 8]
                 rc1 = Cm[b, nbc, t0 + ib + 8]
-        sB[g * STATES + kb, ib] = rb0
-        sB[g * STATES + kb, ib + 8] = rb1
-        sC[g * STATES + kb, ib] = rc0
-        sC[g * STATES + kb, ib + 8] = rc1
+        row = g * STATES + kb
+        shared_put(sB, ib * MAX_ROWS + row, rb0)
+        shared_put(sB, (ib + 8) * MAX_ROWS + row, rb1)
+        shared_put(sC, ib * MAX_ROWS + row, rc0)
+        shared_put(sC, (ib + 8) * MAX_ROWS + row, rc1)
         h0 = wp.vector(dtype=u.dtype, length=STATES)
         for k in range(STATES):
             if n0 + k < N:
@@ -279,50 +292,55 @@ def tiled_backward(
                 h = h2
             elif p == 3:
                 h = h3
-            # replay the piece, keeping h[t-1] and exp(dt A) of every step in registers
-            hs = wp.vector(dtype=u.dtype, length=REPLAY)
+            # replay the piece, keeping every state (hs[i] before step i, hs[i + 1] after it) and
+            # exp(dt A) in registers
+            hs = wp.vector(dtype=u.dtype, length=REPLAY_STATES)
             es = wp.vector(dtype=u.dtype, length=REPLAY)
+            for k in range(STATES):
+                hs[k] = h[k]
             for i in range(PIECE):
-                dtv = sdt[r0 + i, c]
-                duv = sdu[r0 + i, c]
+                r = r0 + i
+                dtv = sdt[r * CHANNELS + c]
+                duv = sdu[r * CHANNELS + c]
+                bv = shared_get4(sB, r * MAX_ROWS + g * STATES)
                 for k in range(STATES):
                     e = exp2(dtv * a[k])
-                    hs[i * STATES + k] = h[k]
                     es[i * STATES + k] = e
-                    h[k] = e * h[k] + duv * sB[g * STATES + k, r0 + i]
+                    hs[(i + 1) * STATES + k] = e * hs[i * STATES + k] + duv * bv[k]
             for ii in range(PIECE):
                 i = PIECE - 1 - ii
-                dtv = sdt[r0 + i, c]
-                duv = sdu[r0 + i, c]
-                gv = sg[r0 + i, c]
-                terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
+                r = r0 + i
+                dtv = sdt[r * CHANNELS + c]
+                duv = sdu[r * CHANNELS + c]
+                gv = sg[r * CHANNELS + c]
+                bv = shared_get4(sB, r * MAX_ROWS + g * STATES)
+                cv = shared_get4(sC, r * MAX_ROWS + g * STATES)
                 acc1 = zero
                 acc2 = zero
                 for k in range(STATES):
-                    bv = sB[g * STATES + k, r0 + i]
-                    hp = hs[i * STATES + k]
-                    e = es[i * STATES + k]
-                    dh = gv * sC[g * STATES + k, r0 + i] + q[k]
-                    acc1 += dh * bv
-                    qk = e * dh
+                    dh = gv * cv[k] + q[k]  # dL/dh[t]
+                    acc1 += dh * bv[k]
+                    qk = es[i * STATES + k] * dh  # dL/dh[t-1] through the decay
                     q[k] = qk
-                    rh = qk * hp
+                    rh = qk * hs[i * STATES + k]
                     acc2 += a[k] * rh
                     dA_acc[k] = dA_acc[k] + dtv * rh
-                    terms[k] = dh * duv
-                    terms[k + 4] = gv * (e * hp + duv * bv)
-                red1[g, r0 + i, c] = acc1
-                red2[g, r0 + i, c] = acc2
-                total = lane_sums(terms)
-                jb = (c >> 2) & 7
-                t = t0 + r0 + i
-                if (c & 3) == 0 and t < L:
-                    if jb < 4:
-                        if n0 + jb < N:
-                            dB_part[dtile, b, n0 + jb, t] = total
-                    else:
-                        if n0 + jb - 4 < N:
-                            dC_part[dtile, b, n0 + jb - 4, t] = total
+                    # this lane's dB and dC terms, summed over the warp's lanes after the piece
+                    shared_put(xs, xbase + (i * 8 + k) * SUM_STRIDE + c, dh * duv)
+                    shared_put(xs, xbase + (i * 8 + 4 + k) * SUM_STRIDE + c, gv * hs[(i + 1) * STATES + k])
+                shared_put(red1, (g * WINDOW + r) * CHANNELS + c, acc1)
+                shared_put(red2, (g * WINDOW + r) * CHANNELS + c, acc2)
+            # the sums over the warp's 32 channels: lane c owns row c (step c // 8 of the piece, value c % 8)
+            warp_sync()
+            total = row_sum(xs, xbase + c * SUM_STRIDE)
+            t = t0 + r0 + (c >> 3)
+            nx = n0 + (c & 3)
+            if t < L and nx < N:
+                if (c & 4) == 0:
+                    dB_part[dtile, b, nx, t] = total
+                else:
+                    dC_part[dtile, b, nx, t] = total
+            warp_sync()  # the next piece overwrites the buffer
         block_sync()
         # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
         for j in range(WINDOW):
@@ -332,18 +350,23 @@ def tiled_backward(
                 s2 = zero
                 for v in range(MAX_WARPS):
                     if v < groups:
-                        s1 += red1[v, i, c]
-                        s2 += red2[v, i, c]
+                        s1 += red1[(v * WINDOW + i) * CHANNELS + c]
+                        s2 += red2[(v * WINDOW + i) * CHANNELS + c]
                 s2 = s2 * u.dtype(LN2)
                 if direct != 0:
-                    du[b, t0 + i, d] = step_size(craw[j], use_softplus) * s1 + skip * cg[j]
-                    ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
+                    raw = sraw[i * CHANNELS + c]
+                    uv = su[i * CHANNELS + c]
+                    gv = sg[i * CHANNELS + c]
+                    du[b, t0 + i, d] = sdt[i * CHANNELS + c] * s1 + skip * gv
+                    ddv = (uv * s1 + s2) * softplus_slope(raw, use_softplus)
                     ddelta[b, t0 + i, d] = ddv
-                    dD_acc += cg[j] * cu[j]
+                    dD_acc += gv * uv
                     dbias_acc += ddv
                 else:
                     s_part[2 * sblock, b, t0 + i, d] = s1
                     s_part[2 * sblock + 1, b, t0 + i, d] = s2
+        # the next window's staging overwrites the buffers this one's finish reads
+        block_sync()
     if d < n_dim:
         for k in range(STATES):
             if n0 + k < N:
