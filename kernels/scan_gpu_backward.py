@@ -56,7 +56,7 @@ from .scan_gpu import (
     thread_layout,
 )
 
-__all__ = ["LN2", "row_sum", "warp_sync", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
+__all__ = ["LN2", "row_dot", "warp_sync", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -72,7 +72,7 @@ REPLAY_STATES = wp.constant((int(PIECE) + 1) * int(STATES))
 #: 36 makes the 8 lanes of each quarter-warp read distinct banks)
 SUM_STRIDE = wp.constant(36)
 SUM_ROWS = wp.constant(int(PIECE) * 8)
-SUM_BUFFER = wp.constant(int(MAX_WARPS) * int(PIECE) * 8 * 36)
+SUM_BUFFER = wp.constant(int(MAX_WARPS) * int(PIECE) * 8 * int(SUM_STRIDE))
 #: flat sizes of the shared buffers: [step, channel] and [warp, step, channel] over a window
 WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
@@ -81,39 +81,46 @@ assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
 LN2 = 0.6931471805599453
 
-_ROW_SUM = """
-    // the {n} values of one row of the channel-sum buffer, t[i .. i + {n}) (i a multiple of 4)
+_ROW_DOT = """
+    // sum over the 32 lanes l of x[i + l] * w[j + l]: one row of the channel-sum buffer against one
+    // step's row of dt * u (dB rows) or g (dC rows); i and j multiples of 4
+    const wp::{T}* w = use_g ? g.data.ptr : du.data.ptr;
 #if defined(__CUDA_ARCH__)
-    const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);  // 128-bit shared loads
-    {T} s0 = 0, s1 = 0;
+    const {vec}* px = reinterpret_cast<const {vec}*>(x.data.ptr + i);  // 128-bit shared loads
+    const {vec}* pw = reinterpret_cast<const {vec}*>(w + j);
+    wp::{T} s0 = 0, s1 = 0;
     #pragma unroll
-    for (int m = 0; m < {nv}; m += 2) {{
-        const {vec} x = p[m], y = p[m + 1];
-        s0 += {sum_x};
-        s1 += {sum_y};
+    for (int m = 0; m < {nv}; ++m) {{
+        const {vec} a = px[m], b = pw[m];
+        {body}
     }}
     return s0 + s1;
 #else
-    {T} s = 0;
-    for (int m = 0; m < {n}; ++m)
-        s += t.data.ptr[i + m];
+    wp::{T} s = 0;
+    for (int m = 0; m < 32; ++m)
+        s += x.data.ptr[i + m] * w[j + m];
     return s;
 #endif
 """
-_ROW_SUM_F32 = _ROW_SUM.format(n=32, nv=8, vec="float4", T="wp::float32", sum_x="(x.x + x.y) + (x.z + x.w)",
-                               sum_y="(y.x + y.y) + (y.z + y.w)")
-_ROW_SUM_F64 = _ROW_SUM.format(n=32, nv=16, vec="double2", T="wp::float64", sum_x="x.x + x.y", sum_y="y.x + y.y")
+_ROW_DOT_F32 = _ROW_DOT.format(T="float32", vec="float4", nv=8,
+                               body="s0 = fmaf(a.x, b.x, s0); s1 = fmaf(a.y, b.y, s1); s0 = fmaf(a.z, b.z, s0); s1 = fmaf(a.w, b.w, s1);")
+_ROW_DOT_F64 = _ROW_DOT.format(T="float64", vec="double2", nv=16, body="s0 = fma(a.x, b.x, s0); s1 = fma(a.y, b.y, s1);")
+
+_SUMS_F32 = wp.tile(dtype=wp.float32, shape=(int(SUM_BUFFER),))
+_SUMS_F64 = wp.tile(dtype=wp.float64, shape=(int(SUM_BUFFER),))
+_ROWS_F32 = wp.tile(dtype=wp.float32, shape=(int(WINDOW_CHANNELS),))
+_ROWS_F64 = wp.tile(dtype=wp.float64, shape=(int(WINDOW_CHANNELS),))
 
 
-@wp.func_native(_ROW_SUM_F32)
-def row_sum(t: wp.tile(dtype=wp.float32, shape=(int(SUM_BUFFER),)), i: int) -> wp.float32:
-    """Sum of the 32 lanes' values in row ``i / SUM_STRIDE`` of the channel-sum buffer (8 128-bit loads)."""
+@wp.func_native(_ROW_DOT_F32)
+def row_dot(x: _SUMS_F32, i: int, du: _ROWS_F32, g: _ROWS_F32, j: int, use_g: int) -> wp.float32:
+    """``sum_l x[i + l] * w[j + l]`` over the 32 lanes, ``w`` = ``g`` when ``use_g`` else ``du`` (16 128-bit loads)."""
     ...
 
 
-@wp.func_native(_ROW_SUM_F64)
-def row_sum(t: wp.tile(dtype=wp.float64, shape=(int(SUM_BUFFER),)), i: int) -> wp.float64:  # noqa: F811
-    """Float64 overload of :func:`row_sum`."""
+@wp.func_native(_ROW_DOT_F64)
+def row_dot(x: _SUMS_F64, i: int, du: _ROWS_F64, g: _ROWS_F64, j: int, use_g: int) -> wp.float64:  # noqa: F811
+    """Float64 overload of :func:`row_dot`."""
     ...
 
 
@@ -325,14 +332,15 @@ def tiled_backward(
                     rh = qk * hs[i * STATES + k]
                     acc2 += a[k] * rh
                     dA_acc[k] = dA_acc[k] + dtv * rh
-                    # this lane's dB and dC terms, summed over the warp's lanes after the piece
-                    shared_put(xs, xbase + (i * 8 + k) * SUM_STRIDE + c, dh * duv)
-                    shared_put(xs, xbase + (i * 8 + 4 + k) * SUM_STRIDE + c, gv * hs[(i + 1) * STATES + k])
+                    # this lane's factors of the dB and dC terms (dh * dt u and g * h), summed over the
+                    # warp's lanes after the piece
+                    shared_put(xs, xbase + (i * 8 + k) * SUM_STRIDE + c, dh)
+                    shared_put(xs, xbase + (i * 8 + 4 + k) * SUM_STRIDE + c, hs[(i + 1) * STATES + k])
                 shared_put(red1, (g * WINDOW + r) * CHANNELS + c, acc1)
                 shared_put(red2, (g * WINDOW + r) * CHANNELS + c, acc2)
             # the sums over the warp's 32 channels: lane c owns row c (step c // 8 of the piece, value c % 8)
             warp_sync()
-            total = row_sum(xs, xbase + c * SUM_STRIDE)
+            total = row_dot(xs, xbase + c * SUM_STRIDE, sdu, sg, (r0 + (c >> 3)) * CHANNELS, c & 4)
             t = t0 + r0 + (c >> 3)
             nx = n0 + (c & 3)
             if t < L and nx < N:
