@@ -39,6 +39,7 @@ __all__ = [
     "checkpoint_shape",
     "choose_backward_impl",
     "choose_forward_impl",
+    "time_contiguous",
     "selective_scan_forward",
     "selective_scan_backward",
     "tiled_groups",
@@ -63,6 +64,14 @@ def _launch(kernel, **kwargs) -> None:
 
 def _launch_tiled(kernel, **kwargs) -> None:
     wp.launch_tiled(kernel, record_tape=False, **kwargs)
+
+
+def time_contiguous(a: wp.array) -> int:
+    """1 when consecutive steps of a ``(batch, L, dim)`` sequence are adjacent in memory (a ``(batch, dim, L)``
+    tensor seen through a transposed view), else 0: the tiled kernels stage such an array along time."""
+    if a.ndim != 3 or a.shape[1] < 2 or a.shape[2] < 2:
+        return 0
+    return int(a.strides[1] == wp.types.type_size_in_bytes(a.dtype))
 
 
 def checkpoint_shape(batch: int, length: int, n_state: int, dim: int) -> tuple[int, int, int, int]:
@@ -267,8 +276,9 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     with _cpu_blocks(device):
         _launch_tiled(
             tiled_forward, dim=plan.grid(batch), block_dim=plan.block_dim,
-            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, bias, int(bool(delta_softplus)), direct, y, pre, want_pre,
-                    y_part, last, want_last, ckpt, want_ckpt],
+            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, bias, int(bool(delta_softplus)), time_contiguous(u),
+                    time_contiguous(delta), time_contiguous(z_arr), direct, y, pre, want_pre, y_part, last, want_last,
+                    ckpt, want_ckpt],
             device=device,
         )
     if not direct:
@@ -368,8 +378,8 @@ def selective_scan_backward(
     with _cpu_blocks(device):
         _launch_tiled(
             tiled_backward, dim=plan.grid(batch), block_dim=plan.block_dim,
-            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus,
-                    dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
+            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, time_contiguous(u),
+                    time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
                     dC_part],
             device=device,
         )

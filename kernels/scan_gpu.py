@@ -49,7 +49,7 @@ import warp as wp
 
 from .scan_forward import WINDOW, sigmoid, softplus
 
-__all__ = ["CHANNELS", "CHUNK", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "shared_get4", "shared_put", "staged_row", "step_size",
+__all__ = ["CHANNELS", "CHUNK", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
            "thread_layout", "threads_per_block", "tiled_forward"]
 
 # hand-written adjoints only (the backward kernels): no generated adjoint code
@@ -71,6 +71,7 @@ assert int(STATES) * int(CHUNK) == 32
 assert int(STATES) == 4
 #: flat sizes of the forward's shared buffers: [step, channel], [step, state row], [warp, step, channel]
 CHUNK_CHANNELS = wp.constant(int(CHUNK) * int(CHANNELS))
+TWO_CHUNK_CHANNELS = wp.constant(2 * int(CHUNK) * int(CHANNELS))
 #: flat size of the B and C buffers, [step, state row], of both tiled kernels (a backward window; the
 #: forward uses its first CHUNK steps)
 STATE_ROWS = wp.constant(int(WINDOW) * int(MAX_ROWS))
@@ -194,6 +195,24 @@ def staged_row(j: int, g: int, groups: int, rows: int):
     return -1
 
 
+@wp.func
+def staged_element(j: int, lane: int, g: int, c: int, groups: int, rows: int, time_contiguous: int):
+    """Slot ``j`` of thread ``lane`` in the staging of a ``rows x CHANNELS`` tile: ``(row, channel)``, row -1 if none.
+
+    Both layouts of a ``(batch, L, dim)`` sequence read whole sectors: with channels contiguous in
+    memory (``time_contiguous == 0``) the lanes of warp ``g`` take the 32 channels of rows ``g, g +
+    groups, ...``; with time contiguous (a ``(batch, dim, L)`` tensor seen as ``(batch, L, dim)``)
+    consecutive lanes take consecutive steps of one channel (``rows`` steps, then the next channel).
+    """
+    if time_contiguous == 0:
+        return staged_row(j, g, groups, rows), c
+    e = lane + j * groups * CHANNELS
+    if j * groups * CHANNELS < rows * CHANNELS and e < rows * CHANNELS:
+        ch = e // rows
+        return e - ch * rows, ch
+    return -1, 0
+
+
 # a module of its own: it is compiled per block size (the unrolled staging depends on it) and with fast_math
 @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": True}, cuda_max_registers=128)
 def tiled_forward(
@@ -207,6 +226,9 @@ def tiled_forward(
     has_z: int,
     delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
     use_softplus: int,
+    u_tc: int,  # 1: u's time axis is contiguous in memory (a (B, D, L) tensor): staged along time
+    delta_tc: int,
+    z_tc: int,
     direct: int,  # 1: one state block holds all states: write y (and y_pre); 0: write y_part
     y: wp.array3d(dtype=Any),  # (B, L, D) out when direct
     y_pre: wp.array3d(dtype=Any),  # (B, L, D) out when direct and want_pre: y before the gate
@@ -239,95 +261,104 @@ def tiled_forward(
     for k in range(STATES):
         if n0 + k < N:
             a[k] = A[dc, n0 + k] * u.dtype(LOG2E)
-    bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
-    # shared buffers, flat: [step, channel] (dt, dt * u), [step, state row] (B, C: a thread's 4 states
-    # are one 128-bit load), [warp, step, channel] (per-warp sums of C h)
+    d0 = dtile * CHANNELS
+    # shared buffers, flat: [step, channel] (dt; u and z double-buffered by chunk parity: the finish of
+    # chunk j reads them while a faster warp stages chunk j + 1), [step, state row] (B, C: a thread's 4
+    # states are one 128-bit load), [warp, step, channel] (per-warp sums of C h)
     sdt = wp.tile_zeros(shape=(CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
-    sdu = wp.tile_zeros(shape=(CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
+    su = wp.tile_zeros(shape=(TWO_CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
+    sz = wp.tile_zeros(shape=(TWO_CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
     sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
     sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
     red = wp.tile_zeros(shape=(WARP_CHUNK_CHANNELS,), dtype=u.dtype, storage="shared")
-    # registers: the raw inputs of the next chunk (prefetched), and u / z of the current one
+    # registers: the raw inputs of the next chunk (prefetched); slot j of each array is its own
+    # (row, channel) (staged_element: the arrays' layouts may differ)
     rd = wp.vector(dtype=u.dtype, length=CHUNK)
     ru = wp.vector(dtype=u.dtype, length=CHUNK)
     rz = wp.vector(dtype=u.dtype, length=CHUNK)
-    cu = wp.vector(dtype=u.dtype, length=CHUNK)
-    cz = wp.vector(dtype=u.dtype, length=CHUNK)
     rb = zero
     rc = zero
-    for j in range(CHUNK):  # prefetch chunk 0
-        i = staged_row(j, g, groups, CHUNK)
-        if i >= 0 and i < L:
-            rd[j] = delta[b, i, dc]
-            ru[j] = u[b, i, dc]
-            if has_z != 0:
-                rz[j] = z[b, i, dc]
-    if nb < N and ib < L:
-        rb = Bm[b, nbc, ib]
-        rc = Cm[b, nbc, ib]
-    for t0 in range(0, L, CHUNK):
-        if want_ckpt != 0 and d < n_dim and t0 % WINDOW == 0:
-            for k in range(STATES):
-                if n0 + k < N:
-                    h_ckpt[b, t0 // WINDOW, n0 + k, d] = h[k]
-        # stage chunk t0: dt = softplus(delta + bias) (0 past L: those steps leave h unchanged), dt * u, B, C
-        for j in range(CHUNK):
-            i = staged_row(j, g, groups, CHUNK)
-            if i >= 0:
-                dtv = zero
-                if t0 + i < L:
-                    dtv = step_size(rd[j] + bias, use_softplus)
-                shared_put(sdt, i * CHANNELS + c, dtv)
-                shared_put(sdu, i * CHANNELS + c, dtv * ru[j])
-                cu[j] = ru[j]
-                cz[j] = rz[j]
-        shared_put(sB, ib * MAX_ROWS + g * STATES + kb, rb)
-        shared_put(sC, ib * MAX_ROWS + g * STATES + kb, rc)
-        block_sync()
+    # the delta_bias of each staging slot's channel (the slots' channels do not change along the sequence)
+    sbias = wp.vector(dtype=u.dtype, length=CHUNK)
+    for j in range(CHUNK):
+        i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
+        if i >= 0:
+            sbias[j] = load_or_zero(delta_bias, wp.min(d0 + ch, n_dim - 1))
+    for t0 in range(-CHUNK, L, CHUNK):  # the first pass only prefetches chunk 0
+        if t0 >= 0:
+            if want_ckpt != 0 and d < n_dim and t0 % WINDOW == 0:
+                for k in range(STATES):
+                    if n0 + k < N:
+                        h_ckpt[b, t0 // WINDOW, n0 + k, d] = h[k]
+            # stage chunk t0: dt = softplus(delta + bias) (0 past L: those steps leave h unchanged), u, z, B, C
+            half = ((t0 // CHUNK) % 2) * CHUNK_CHANNELS
+            for j in range(CHUNK):
+                i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
+                if i >= 0:
+                    dtv = zero
+                    if t0 + i < L:
+                        dtv = step_size(rd[j] + sbias[j], use_softplus)
+                    shared_put(sdt, i * CHANNELS + ch, dtv)
+                i, ch = staged_element(j, lane, g, c, groups, CHUNK, u_tc)
+                if i >= 0:
+                    shared_put(su, half + i * CHANNELS + ch, ru[j])
+                if has_z != 0:
+                    i, ch = staged_element(j, lane, g, c, groups, CHUNK, z_tc)
+                    if i >= 0:
+                        shared_put(sz, half + i * CHANNELS + ch, rz[j])
+            shared_put(sB, ib * MAX_ROWS + g * STATES + kb, rb)
+            shared_put(sC, ib * MAX_ROWS + g * STATES + kb, rc)
+            block_sync()
         # prefetch chunk t0 + CHUNK: in flight during the steps below
         t1 = t0 + CHUNK
         for j in range(CHUNK):
-            i = staged_row(j, g, groups, CHUNK)
+            i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
             if i >= 0 and t1 + i < L:
-                rd[j] = delta[b, t1 + i, dc]
-                ru[j] = u[b, t1 + i, dc]
-                if has_z != 0:
-                    rz[j] = z[b, t1 + i, dc]
+                rd[j] = delta[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
+            i, ch = staged_element(j, lane, g, c, groups, CHUNK, u_tc)
+            if i >= 0 and t1 + i < L:
+                ru[j] = u[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
+            if has_z != 0:
+                i, ch = staged_element(j, lane, g, c, groups, CHUNK, z_tc)
+                if i >= 0 and t1 + i < L:
+                    rz[j] = z[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
         rb = zero
         rc = zero
         if nb < N and t1 + ib < L:
             rb = Bm[b, nbc, t1 + ib]
             rc = Cm[b, nbc, t1 + ib]
-        for i in range(CHUNK):
-            dtv = sdt[i * CHANNELS + c]
-            duv = sdu[i * CHANNELS + c]
-            bv = shared_get4(sB, i * MAX_ROWS + g * STATES)
-            cv = shared_get4(sC, i * MAX_ROWS + g * STATES)
-            s = zero
-            for k in range(STATES):
-                hk = exp2(dtv * a[k]) * h[k] + duv * bv[k]
-                h[k] = hk
-                s += cv[k] * hk
-            shared_put(red, (g * CHUNK + i) * CHANNELS + c, s)
-        block_sync()
-        # the rows this warp staged: sum over the warps, skip term, gate, one store each
-        for j in range(CHUNK):
-            i = staged_row(j, g, groups, CHUNK)
-            if i >= 0 and t0 + i < L and d < n_dim:
+        if t0 >= 0:
+            half = ((t0 // CHUNK) % 2) * CHUNK_CHANNELS
+            for i in range(CHUNK):
+                dtv = sdt[i * CHANNELS + c]
+                duv = dtv * su[half + i * CHANNELS + c]
+                bv = shared_get4(sB, i * MAX_ROWS + g * STATES)
+                cv = shared_get4(sC, i * MAX_ROWS + g * STATES)
                 s = zero
-                for w in range(MAX_WARPS):
-                    if w < groups:
-                        s += red[(w * CHUNK + i) * CHANNELS + c]
-                if direct != 0:
-                    yv = s + skip * cu[j]
-                    if want_pre != 0:
-                        y_pre[b, t0 + i, d] = yv
-                    if has_z != 0:
-                        yv = gated(yv, cz[j])
-                    y[b, t0 + i, d] = yv
-                else:
-                    y_part[sblock, b, t0 + i, d] = s
+                for k in range(STATES):
+                    hk = exp2(dtv * a[k]) * h[k] + duv * bv[k]
+                    h[k] = hk
+                    s += cv[k] * hk
+                shared_put(red, (g * CHUNK + i) * CHANNELS + c, s)
+            block_sync()
+            # rows g, g + groups, ... of the chunk: sum over the warps, skip term, gate, one store each
+            for j in range(CHUNK):
+                i = staged_row(j, g, groups, CHUNK)
+                if i >= 0 and t0 + i < L and d < n_dim:
+                    s = zero
+                    for w in range(MAX_WARPS):
+                        if w < groups:
+                            s += red[(w * CHUNK + i) * CHANNELS + c]
+                    if direct != 0:
+                        yv = s + skip * su[half + i * CHANNELS + c]
+                        if want_pre != 0:
+                            y_pre[b, t0 + i, d] = yv
+                        if has_z != 0:
+                            yv = gated(yv, sz[half + i * CHANNELS + c])
+                        y[b, t0 + i, d] = yv
+                    else:
+                        y_part[sblock, b, t0 + i, d] = s
     if want_last != 0 and d < n_dim:
         for k in range(STATES):
             if n0 + k < N:

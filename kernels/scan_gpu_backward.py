@@ -51,6 +51,7 @@ from .scan_gpu import (
     load_or_zero,
     shared_get4,
     shared_put,
+    staged_element,
     staged_row,
     step_size,
     thread_layout,
@@ -181,6 +182,10 @@ def tiled_backward(
     y_pre: wp.array3d(dtype=Any),  # (B, L, D) forward output before the gate (when has_z)
     delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
     use_softplus: int,
+    u_tc: int,  # 1: the array's time axis is contiguous in memory (staged along time; see staged_element)
+    delta_tc: int,
+    z_tc: int,
+    dy_tc: int,
     dy: wp.array3d(dtype=Any),  # (B, L, D) dL/dy
     h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
     q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
@@ -216,8 +221,8 @@ def tiled_backward(
             a[k] = A[dc, n0 + k] * u.dtype(LOG2E)
             if has_q_end != 0 and d < n_dim:
                 q[k] = q_end[b, dc, n0 + k]
-    bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
+    d0 = dtile * CHANNELS
     # shared buffers, flat: [step, channel] (dt, dt * u, g = dy * silu(z), u, delta + bias: what the
     # window's steps and its finish read), [step, state row] (B, C: a thread's 4 states are one 128-bit
     # load), [warp, step, channel] (per-warp sums over the states)
@@ -226,6 +231,8 @@ def tiled_backward(
     sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
     su = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
     sraw = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
+    sdy = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy and z (with z only)
+    sz = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")
     sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
     sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
     red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
@@ -234,36 +241,53 @@ def tiled_backward(
     xbase = g * SUM_ROWS * SUM_STRIDE
     dD_acc = zero
     dbias_acc = zero
+    # the delta_bias of each staging slot's channel (the slots' channels do not change along the sequence)
+    sbias = wp.vector(dtype=u.dtype, length=WINDOW)
+    for j in range(WINDOW):
+        i, ch = staged_element(j, lane, g, c, groups, WINDOW, delta_tc)
+        if i >= 0:
+            sbias[j] = load_or_zero(delta_bias, wp.min(d0 + ch, n_dim - 1))
     n_win = (L + WINDOW - 1) // WINDOW
     for wi in range(n_win):
         w = n_win - 1 - wi
         t0 = w * WINDOW
-        # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), u, delta + bias, B, C; the loads
-        # are independent of each other, so one memory latency a window (the block's other warps, and the
-        # SM's other block, compute meanwhile)
+        # stage window w in two phases.  A: each input array is read along its contiguous axis
+        # (staged_element) into shared memory: delta + bias and dt (0 past L and past the last channel,
+        # so that those lanes add nothing to dB / dC), u, dy (straight into g without z) and z; the loads
+        # are independent of each other (one memory latency a window, hidden by the other warps)
         for j in range(WINDOW):
-            i = staged_row(j, g, groups, WINDOW)
+            i, ch = staged_element(j, lane, g, c, groups, WINDOW, delta_tc)
             if i >= 0:
-                raw = bias
-                uv = zero
+                dch = d0 + ch
+                raw = zero
                 dtv = zero
-                gv = zero
-                if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
-                    raw = delta[b, t0 + i, d] + bias
-                    uv = u[b, t0 + i, d]
-                    dyv = dy[b, t0 + i, d]
+                if t0 + i < L and dch < n_dim:
+                    raw = delta[b, t0 + i, dch] + sbias[j]
                     dtv = step_size(raw, use_softplus)
-                    gv = dyv
-                    if has_z != 0:
-                        zv = z[b, t0 + i, d]
-                        gv = dyv * silu(zv)
-                        if sblock == 0 and direct != 0:  # else backward_prepare writes dz
-                            dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
-                shared_put(sdt, i * CHANNELS + c, dtv)
-                shared_put(sdu, i * CHANNELS + c, dtv * uv)
-                shared_put(sg, i * CHANNELS + c, gv)
-                shared_put(su, i * CHANNELS + c, uv)
-                shared_put(sraw, i * CHANNELS + c, raw)
+                shared_put(sraw, i * CHANNELS + ch, raw)
+                shared_put(sdt, i * CHANNELS + ch, dtv)
+            i, ch = staged_element(j, lane, g, c, groups, WINDOW, u_tc)
+            if i >= 0:
+                uv = zero
+                if t0 + i < L and d0 + ch < n_dim:
+                    uv = u[b, t0 + i, d0 + ch]
+                shared_put(su, i * CHANNELS + ch, uv)
+            i, ch = staged_element(j, lane, g, c, groups, WINDOW, dy_tc)
+            if i >= 0:
+                dyv = zero
+                if t0 + i < L and d0 + ch < n_dim:
+                    dyv = dy[b, t0 + i, d0 + ch]
+                if has_z != 0:
+                    shared_put(sdy, i * CHANNELS + ch, dyv)
+                else:
+                    shared_put(sg, i * CHANNELS + ch, dyv)
+            if has_z != 0:
+                i, ch = staged_element(j, lane, g, c, groups, WINDOW, z_tc)
+                if i >= 0:
+                    zv = zero
+                    if t0 + i < L and d0 + ch < n_dim:
+                        zv = z[b, t0 + i, d0 + ch]
+                    shared_put(sz, i * CHANNELS + ch, zv)
         rb0 = zero
         rb1 = zero
         rc0 = zero
@@ -284,6 +308,18 @@ def tiled_backward(
         for k in range(STATES):
             if n0 + k < N:
                 h0[k] = h_ckpt[b, w, n0 + k, dc]
+        block_sync()
+        # B: the rows this warp finishes (channel per lane): dt * u, and g = dy * silu(z) with dz
+        for j in range(WINDOW):
+            i = staged_row(j, g, groups, WINDOW)
+            if i >= 0:
+                shared_put(sdu, i * CHANNELS + c, sdt[i * CHANNELS + c] * su[i * CHANNELS + c])
+                if has_z != 0:
+                    dyv = sdy[i * CHANNELS + c]
+                    zv = sz[i * CHANNELS + c]
+                    shared_put(sg, i * CHANNELS + c, dyv * silu(zv))
+                    if sblock == 0 and direct != 0 and t0 + i < L and d < n_dim:  # else backward_prepare writes dz
+                        dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
         block_sync()
         # the states before each PIECE of the window: the checkpoint, advanced piece by piece
         h1 = advance(h0, a, sdt, sdu, sB, g, c, 0)

@@ -149,41 +149,57 @@ def _opt_warp(t: torch.Tensor | None) -> wp.array | None:
     return None if t is None else to_warp(t)
 
 
-def _time_major(t: torch.Tensor | None) -> torch.Tensor | None:
-    """(batch, dim, L) -> contiguous (batch, L, dim), the kernels' layout (free when it already is)."""
-    return None if t is None else t.transpose(1, 2).contiguous()
+def _sequence_view(t: torch.Tensor | None) -> torch.Tensor | None:
+    """(batch, dim, L) -> the (batch, L, dim) view the kernels index, without a copy when either the channel
+    or the time axis is contiguous in memory (a time-major tensor, or a plain (batch, dim, L) one: the tiled
+    kernels stage either along its contiguous axis); any other layout is copied to time-major once."""
+    if t is None:
+        return None
+    v = t.transpose(1, 2)
+    if (v.stride(2) == 1 or v.stride(1) == 1) and min(v.stride()) >= 0:
+        return v
+    return v.contiguous()
+
+
+def _view_warp(t: torch.Tensor) -> wp.array:
+    """``wp.array`` view of a (possibly strided) tensor, no copy."""
+    return wp.from_torch(t.detach())
+
+
+def _opt_view(t: torch.Tensor | None) -> wp.array | None:
+    return None if t is None else _view_warp(t)
 
 
 class _SelectiveScanFunction(torch.autograd.Function):
     """Forward and backward are Warp kernels; tensors cross zero-copy on torch's current stream.
 
-    The kernels work on time-major ``(batch, L, dim)`` sequences; (batch, dim, L) inputs are
-    transposed once (a no-op copy-free view when their memory is already time-major, as in
-    :class:`egoflow_warp.model.Mamba`), and outputs are returned as (batch, dim, L) views of
-    time-major memory.
+    The kernels index ``(batch, L, dim)`` sequences; (batch, dim, L) inputs are passed as transposed
+    views without a copy when their channel or time axis is contiguous (both kinds are read in whole
+    sectors by the tiled kernels; other layouts are copied once), and outputs are returned as
+    (batch, dim, L) views of time-major memory.
     """
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, forward_impl, backward_impl):
         from .scan import checkpoint_shape, choose_backward_impl, selective_scan_forward
 
-        u, delta, z = _time_major(u), _time_major(delta), _time_major(z)  # (B, L, D)
+        u, delta, z = _sequence_view(u), _sequence_view(delta), _sequence_view(z)  # (B, L, D) views
         A, B, C = A.contiguous(), B.contiguous(), C.contiguous()
         D, delta_bias = (None if t is None else t.contiguous() for t in (D, delta_bias))
         batch, length, dim = u.shape
         grad = any(ctx.needs_input_grad)
-        y = torch.empty_like(u)
+        y = u.new_empty(u.shape)  # time-major
         # the sequential backward reads dt; the tiled one recomputes it from delta
         keep_dt = grad and (backward_impl or choose_backward_impl(warp_device(u))) == "sequential"
-        dt = torch.empty_like(u) if keep_dt else None
-        y_pre = torch.empty_like(u) if z is not None and grad else None
+        dt = u.new_empty(u.shape) if keep_dt else None
+        y_pre = u.new_empty(u.shape) if z is not None and grad else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
         # the state before every WINDOW steps (1/16 of all states), kept only when a backward will run
         h_ckpt = u.new_empty(checkpoint_shape(batch, length, A.shape[1], dim)) if grad else None
         with launch_stream(u):
             selective_scan_forward(
-                to_warp(u), to_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),
-                D=_opt_warp(D), z=_opt_warp(z), delta_bias=_opt_warp(delta_bias), delta_softplus=delta_softplus,
+                _view_warp(u), _view_warp(delta), to_warp(A), to_warp(B), to_warp(C), to_warp(y),
+                D=_opt_warp(D), z=_opt_view(z), delta_bias=_opt_warp(delta_bias), delta_softplus=delta_softplus,
                 dt=_opt_warp(dt), y_pre=_opt_warp(y_pre), last_state=_opt_warp(last), h_ckpt=_opt_warp(h_ckpt),
                 impl=forward_impl,
             )
@@ -197,19 +213,19 @@ class _SelectiveScanFunction(torch.autograd.Function):
     def backward(ctx, dy, dlast=None):
         from .scan import selective_scan_backward
 
-        u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # sequences time-major
-        dy = _time_major(dy)
-        du, ddelta = torch.empty_like(u), torch.empty_like(u)
+        u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # (B, L, D) views
+        dy = _sequence_view(dy)
+        du, ddelta = u.new_empty(u.shape), u.new_empty(u.shape)  # time-major, like every output
         dA = torch.empty_like(A)
         dB, dC = torch.empty_like(B), torch.empty_like(C)
         dD = torch.empty_like(D) if D is not None else None
-        dz = torch.empty_like(z) if z is not None else None
+        dz = z.new_empty(z.shape) if z is not None else None
         dbias = torch.empty_like(delta_bias) if delta_bias is not None else None
         with launch_stream(u):
             selective_scan_backward(
-                to_warp(dy), to_warp(u), to_warp(delta), _opt_warp(dt), to_warp(A), to_warp(B), to_warp(C),
+                _view_warp(dy), _view_warp(u), _view_warp(delta), _opt_warp(dt), to_warp(A), to_warp(B), to_warp(C),
                 to_warp(du), to_warp(ddelta), to_warp(dA), to_warp(dB), to_warp(dC),
-                D=_opt_warp(D), dD=_opt_warp(dD), z=_opt_warp(z), y_pre=_opt_warp(y_pre), dz=_opt_warp(dz),
+                D=_opt_warp(D), dD=_opt_warp(dD), z=_opt_view(z), y_pre=_opt_warp(y_pre), dz=_opt_warp(dz),
                 delta_bias=_opt_warp(delta_bias), ddelta_bias=_opt_warp(dbias), delta_softplus=ctx.delta_softplus,
                 dlast_state=None if dlast is None else to_warp(dlast.contiguous()), impl=ctx.backward_impl,
                 h_ckpt=_opt_warp(h_ckpt),
