@@ -29,7 +29,7 @@ import warp as wp
 from .scan_backward import backward_prepare, lane_backward, lane_backward_finish
 from .scan_forward import STATE_GROUP, WINDOW, delta_prepare, scan_finish, scan_output
 from .scan_gpu import CHANNELS, MAX_WARPS, STATES, tiled_forward
-from .scan_gpu_backward import sum_batch, sum_channel_tiles, sum_state_blocks, tiled_backward
+from .scan_gpu_backward import finish_state_blocks, sum_batch, sum_channel_tiles, tiled_backward
 from .tape_utils import accumulate_into, active_tape
 
 __all__ = [
@@ -383,16 +383,10 @@ def selective_scan_backward(
                     dC_part],
             device=device,
         )
-    if not direct:  # several state blocks: add their sums, then the sequential schedule's finish
-        _launch(sum_state_blocks, dim=(batch, length, dim), inputs=[s_part, u, delta, bias, use_softplus, du, ddelta],
-                device=device)
-        g = dy
-        if has_z:
-            g = wp.empty((batch, length, dim), dtype=dtype, device=device)
-            _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
-        _launch(lane_backward_finish, dim=(batch, dim),
-                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
-                device=device)
+    if not direct:  # several state blocks: add their sums and finish du, ddelta, dz, dD, ddelta_bias in one pass
+        _launch(finish_state_blocks, dim=(batch, -(-length // WINDOW), dim),
+                inputs=[s_part, u, delta, bias, use_softplus, dy, z_arr, has_z, pre, d_arr, du, ddelta, dz_arr, dD_arr,
+                        dbias_arr], device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dB_part, dB], device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dC_part, dC], device=device)
     _launch(sum_batch, dim=(n_state, dim), inputs=[dA_part, dA], device=device)
