@@ -13,8 +13,11 @@ whole sequence, the CPU default) and ``"tiled"`` (:mod:`.scan_gpu`, :mod:`.scan_
 
 Shapes (note the **time-major** sequences, unlike the torch API): ``u, delta, z, y: (batch, L, dim)``,
 ``A: (dim, N)``, ``B, C: (batch, N, L)``, ``D, delta_bias: (dim,)``, ``last_state: (batch, dim, N)``;
-float32 or float64, contiguous.  Time-major puts consecutive channels at consecutive addresses,
-which is what both schedules' thread layouts read in one line per warp.
+float32 or float64.  ``A, B, C, D, delta_bias`` and every output are contiguous; the input
+sequences ``u, delta, z, dy`` may also be strided views: the ``tiled`` kernels stage each one along
+its contiguous axis (:func:`time_contiguous`), so a ``(batch, dim, L)`` tensor passed as its
+transposed view is read in whole sectors without a copy (the ``sequential`` schedule indexes any
+strides, fastest on time-major memory).
 Temporaries come from ``wp.empty`` on the current stream and are released on return.
 """
 

@@ -5,39 +5,41 @@ Same recurrence and outputs as :mod:`.scan_forward` (see there).  Launched with
 ``groups`` at most :data:`MAX_WARPS` = 8:
 
 * a block owns ``CHANNELS`` = 32 consecutive channels (one per lane of a warp) and
-  ``groups * STATES`` states (one group of :data:`STATES` states per warp); thread ``(g, c)``
-  keeps the states ``n0 + g * STATES + k`` (``k < STATES``) of channel ``d0 + c`` in registers
-  for the whole sequence;
+  ``groups * STATES`` states (one group of :data:`STATES` = 4 states per warp); thread ``(g, c)``
+  keeps the states ``n0 + g * STATES + k`` of channel ``d0 + c`` in registers for the whole sequence;
 * time runs in chunks of :data:`CHUNK` = 8 steps, **software-pipelined**: each thread holds in
-  registers the raw inputs of the next chunk (its rows of ``delta``, ``u``, ``z``: warp ``g``
-  stages rows ``g, g + groups, ...``; one ``B`` and one ``C`` value: ``STATES x CHUNK`` = 32 per
-  warp), issued right after the current chunk is staged, so the loads are in flight while the
-  chunk's steps run.  Staging writes ``dt = softplus(delta + bias)``, ``dt * u`` and the ``B``/``C``
-  rows into shared memory; one block barrier; the steps (one ``exp2`` per state-step, shared loads
-  and multiply-adds, no global memory access, no branch); each thread's ``sum_k C h`` per step
-  goes to a per-warp shared row; a second barrier; the warp that staged a row sums it over the
-  warps, adds the skip term ``D u`` and the gate ``silu(z)`` and stores it.  Two barriers a chunk,
-  no Warp tile operations in the loop (each of those synchronises the block, and the previous
-  version's ~14 barriers and ~6 dependent global round trips a chunk, at one 512-thread block an SM,
-  were its measured cost); the state before every ``WINDOW`` = 16 steps is stored for the backward
-  when asked;
+  registers the raw inputs of the next chunk (its staging slots of ``delta``, ``u``, ``z`` and one
+  ``B`` and one ``C`` value), issued right after the current chunk is staged, so the loads are in
+  flight while the chunk's steps run.  Staging writes ``dt = softplus(delta + bias)``, ``u``, ``z``
+  and the ``B``/``C`` rows into shared memory; one block barrier; the steps (per step two scalar and
+  two 128-bit shared loads - a thread's 4 states of ``B`` and of ``C`` are adjacent -, per state one
+  ``exp2`` and multiply-adds, no global access, no branch); each thread's ``sum_k C h`` per step goes
+  to a per-warp shared row; a second barrier; the warp that owns a step sums its row over the warps,
+  adds ``D u`` and the gate ``silu(z)`` and stores it.  ``u`` and ``z`` are double-buffered by chunk
+  parity (the finish of chunk ``j`` reads them while a faster warp stages chunk ``j + 1``); the state
+  before every ``WINDOW`` = 16 steps is stored for the backward when asked;
+* **two block barriers a chunk, and only two**: shared memory is written with :func:`shared_put`,
+  not Warp's ``tile[i] = v``, which synchronises the whole block after every element store (the
+  previous version therefore ran 14 barriers a chunk, not the 2 its code showed: read in its sm_90
+  machine code with ``../shared/tools/kernel-registers``' build and ``cuobjdump``);
+* each sequence is staged along its contiguous axis (:func:`staged_element`): for a time-major
+  array the lanes read 32 consecutive channels of one step, for a ``(batch, dim, L)`` tensor seen as
+  ``(batch, L, dim)`` consecutive lanes read consecutive steps of one channel; both read whole
+  32-byte sectors, so the torch API passes ``(batch, dim, L)`` inputs without transposing them;
 * with more states than one block holds (``N > 8 * STATES``), several state blocks write partial
   sums that :data:`~.scan_forward.scan_finish` adds up (skip term and gate there).
 
 Why this layout: the sequential kernel (:mod:`.scan_forward`) costs ~35 instructions per
 state-step on a GPU (Warp's array indexing with run-time strides recomputed per access, a branch
-per state, the ``expf`` fix-up code, a global load per B/C value) at 254 registers a thread, and its
-loads cannot move ahead of the stores in its loop.  Here the B/C reads are shared loads with
-compile-time offsets, ``exp`` is one ``MUFU.EX2`` (``exp(x) = exp2(x log2 e)`` with ``log2 e``
-folded into ``A`` once; the module is compiled with ``fast_math``), and the step loop is ~7
-instructions per state-step (sm_90 SASS read with ``../shared/tools/kernel-registers``' build).
-Loads past ``N`` or ``L`` are skipped (zeros); steps past ``L`` in the last chunk run with
-``dt = 0`` (state unchanged) and their outputs are not stored.
+per state, the ``expf`` fix-up code, a global load per B/C value) at 254 registers a thread.  Here
+``exp`` is one ``MUFU.EX2`` (``exp(x) = exp2(x log2 e)`` with ``log2 e`` folded into ``A`` once; the
+module is compiled with ``fast_math``).  Loads past ``N`` or ``L`` are skipped (zeros); steps past
+``L`` in the last chunk run with ``dt = 0`` (state unchanged) and their outputs are not stored.
 
 Device: written for CUDA; the same kernel runs on CPU as Warp's cooperative fibers (the launcher sets
-``wp.config.enable_cpu_blocks``), slowly, so that it is tested on machines without a GPU.  (At 16
-warps a block the fibers gave wrong sums on CPU while a phase-by-phase simulation of the same
-schedule was exact: the block size is capped at 8 warps, the size that is tested everywhere.)
+``wp.config.enable_cpu_blocks``), slowly, so that it is tested on machines without a GPU; the CPU
+fibers switch only at barriers, so a barrier missing between a write and a read by another thread
+shows up there as a wrong result.  Blocks are capped at 8 warps, the size tested on both devices.
 """
 
 

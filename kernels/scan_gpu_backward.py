@@ -4,32 +4,38 @@ Same adjoint as :mod:`.scan_backward` (the formulas are there).  Launched like t
 ``wp.launch_tiled(dim=(batch, ceil(dim / 32), state_blocks), block_dim=32 * groups)``, thread
 ``(g, c)`` owning the :data:`~.scan_gpu.STATES` states ``n0 + k`` of channel ``d0 + c``.
 
-The thread walks the sequence backwards one ``WINDOW`` (16 steps) at a time.  Per window the block
-stages the window's ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) and the ``B``/``C``
-rows into shared memory, each thread loading its own rows and elements with plain loads that are all
-issued together (one memory latency a window, hidden by the block's other warps and the SM's second
-block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Each
-thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
-state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
-the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
-adjoint ``q`` of its states carried in registers across the whole sequence (so ``exp`` is
-evaluated 1.75 times per state-step).  Lanes past the last channel stage zeros, so they add
-nothing to the sums over channels.  The sums:
+The thread walks the sequence backwards one ``WINDOW`` (16 steps) at a time.  Per window:
 
-* over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
-  after a second barrier, the warp that staged a row sums it over the warps and finishes it (``dt``,
+* **staging, two phases** (block barriers between them): A, every input is read along its
+  contiguous axis (:func:`~.scan_gpu.staged_element`) into shared memory - ``delta + bias`` and
+  ``dt`` (0 past ``L`` and past the last channel, so those lanes add nothing to ``dB``/``dC``), ``u``,
+  ``dy``, ``z``, and the ``B``/``C`` rows; the loads are independent of each other (one memory latency
+  a window, hidden by the block's other warps and the SM's second block); B, the warp that owns a
+  step computes ``dt u`` and ``g = dy silu(z)`` (and stores ``dz``) from those rows;
+* **replay**: from the forward's checkpoint ``h_ckpt`` each thread advances its states through the
+  window keeping the state before each :data:`PIECE` of 4 steps, then takes the pieces from last to
+  first: it replays the piece keeping every state and ``exp(dt A)`` in registers and runs its reverse
+  steps, the adjoint ``q`` of its states carried in registers across the whole sequence (``exp`` is
+  evaluated 1.75 times per state-step);
+* **sums over the states** (``du``, ``ddelta``): per thread over its states into per-warp shared rows;
+  after a barrier the warp that owns a step sums its row over the warps and finishes it (``dt``,
   ``D``, softplus derivative) when one state block holds every state, else writes partial sums that
-  :data:`sum_state_blocks` adds up for the sequential schedule's
-  :data:`~.scan_backward.lane_backward_finish` (skip term, softplus);
-* over the channels (``dB``, ``dC``): at every step the 8 values of a thread (4 ``dB`` and 4 ``dC``
-  terms) are summed over the 32 lanes of its warp by :func:`lane_sums` (a transposing butterfly of
-  warp shuffles: 9 shuffles for 8 sums), and one partial sum per 32-channel tile is stored;
-  :data:`sum_channel_tiles` adds the tiles up (deterministic, no atomics);
-* over batch and time (``dA``): in registers over time, one partial per batch element, summed by
+  :data:`finish_state_blocks` adds up and finishes in one pass;
+* **sums over the channels** (``dB[n, t] = sum_d dh dt u``, ``dC[n, t] = sum_d g h``): after each piece
+  a thread writes its 4 ``dh`` and 4 ``h`` of each step into a per-warp shared buffer (rows padded to
+  :data:`SUM_STRIDE` = 36 so that the 8 lanes of a quarter-warp hit distinct banks), ``__syncwarp``,
+  and lane ``c`` computes one of the piece's 32 sums as a dot product of its row with the step's row
+  of ``dt u`` or ``g`` (:func:`row_dot`: 16 128-bit shared loads and 32 FMAs); one partial per
+  32-channel tile is stored and :data:`sum_channel_tiles` adds the tiles in a fixed order
+  (deterministic, no atomics).  This replaces a transposing butterfly of 9 warp shuffles, 9 adds and
+  14 selects per step and thread (8 instructions per state-step -> ~4.5);
+* **over batch and time** (``dA``): in registers over time, one partial per batch element, summed by
   :data:`sum_batch`.  ``dD`` and ``ddelta_bias``: per-thread sums over its rows, one atomic add each.
 
-On CPU the kernel runs as Warp's cooperative fibers (slowly, for testing): :func:`lane_sums` then
-exchanges the lanes' values through memory between two block barriers.
+Shared memory is written with :func:`~.scan_gpu.shared_put` (no block barrier per element store,
+unlike Warp's ``tile[i] = v``, which put ~44 barriers in each window of the previous version); four
+barriers a window.  On CPU the kernel runs as Warp's cooperative fibers (slowly, for testing);
+:func:`warp_sync` is a block barrier there.
 """
 
 from __future__ import annotations

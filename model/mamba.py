@@ -170,7 +170,7 @@ class Mamba(nn.Module):
             x, delta, B, C, z = (v.to(A.dtype) for v in (x, delta, B, C, z))
         y = self._scan(
             x, delta, A, B, C, self.D, z, delta_bias=self.dt_proj.bias, delta_softplus=True,
-        )  # (B, E, L); the Warp scan works time-major, so delta (and its outputs) need no copy
+        )  # (B, E, L); the Warp scan reads x (dim-major), delta and z (time-major views) in place: no copies
         return self.out_proj(y.transpose(1, 2))  # (B, L, d_model)
 
 
