@@ -31,8 +31,8 @@ import warp as wp
 
 from .scan_backward import backward_prepare, lane_backward, lane_backward_finish
 from .scan_forward import STATE_GROUP, WINDOW, delta_prepare, scan_finish, scan_output
-from .scan_gpu import CHANNELS, MAX_WARPS, STATES, tiled_forward
-from .scan_gpu_backward import finish_state_blocks, sum_batch, sum_channel_tiles, tiled_backward
+from .scan_gpu import CHANNELS, FORWARD_SHARED_ELEMENTS, MAX_WARPS, STATES, tiled_forward
+from .scan_gpu_backward import BACKWARD_SHARED_ELEMENTS, finish_state_blocks, sum_batch, sum_channel_tiles, tiled_backward
 from .tape_utils import accumulate_into, active_tape
 
 __all__ = [
@@ -42,10 +42,13 @@ __all__ = [
     "checkpoint_shape",
     "choose_backward_impl",
     "choose_forward_impl",
+    "check_tiled_fits",
     "time_contiguous",
     "selective_scan_forward",
     "selective_scan_backward",
+    "tiled_fits",
     "tiled_groups",
+    "tiled_shared_bytes",
     "STATE_GROUP",
     "WINDOW",
 ]
@@ -100,12 +103,44 @@ def choose_forward_impl(device) -> str:
     return "sequential" if wp.get_device(device).is_cpu else "tiled"
 
 
-def choose_backward_impl(device) -> str:
+def tiled_shared_bytes(itemsize: int) -> tuple[int, int]:
+    """Shared memory per block (bytes) of the tiled forward and backward for ``itemsize``-byte floats
+    (4: float32, 8: float64); independent of the problem size and of the block size."""
+    return FORWARD_SHARED_ELEMENTS * itemsize, BACKWARD_SHARED_ELEMENTS * itemsize
+
+
+def tiled_fits(max_shared_bytes: int, itemsize: int) -> tuple[bool, bool]:
+    """Whether the tiled forward / backward fit a device's opt-in shared memory per block."""
+    forward, backward = tiled_shared_bytes(itemsize)
+    return forward <= max_shared_bytes, backward <= max_shared_bytes
+
+
+def choose_backward_impl(device, itemsize: int | None = None) -> str:
     """The backward schedule used when none is forced: ``"sequential"`` on CPU, ``"tiled"`` on CUDA.
 
-    On a GPU the sequential schedule's atomics into ``dB``/``dC`` contend across all channels.
+    On a GPU the sequential schedule's atomics into ``dB``/``dC`` contend across all channels.  With
+    ``itemsize`` (bytes per float) given, a GPU whose blocks cannot hold the tiled backward's shared
+    memory (float64 needs 176 KB: more than an A100 or an sm_86/89 card allows) gets ``"sequential"``.
     """
-    return choose_forward_impl(device)
+    dev = wp.get_device(device)
+    if dev.is_cpu:
+        return "sequential"
+    if itemsize is not None and not tiled_fits(dev.max_shared_memory_per_block, itemsize)[1]:
+        return "sequential"
+    return "tiled"
+
+
+def check_tiled_fits(name: str, device, itemsize: int, backward: bool) -> None:
+    """A clear error, instead of a failed launch, when a forced tiled kernel cannot fit the device."""
+    dev = wp.get_device(device)
+    if dev.is_cpu:
+        return
+    need = tiled_shared_bytes(itemsize)[int(backward)]
+    if need > dev.max_shared_memory_per_block:
+        raise ValueError(
+            f"{name}='tiled': the tiled {'backward' if backward else 'forward'} needs {need} bytes of shared memory "
+            f"per block in {8 * itemsize}-bit floats, {dev.alias} allows {dev.max_shared_memory_per_block}; "
+            f"use 'sequential' (or None: chosen per device) or float32")
 
 
 def tiled_groups(n_state: int) -> int:
@@ -252,6 +287,8 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     _check_checkpoints(h_ckpt, u, A)
     impl = choose_forward_impl(device) if impl is None else impl
     _check_impl("impl", impl, FORWARD_IMPLS)
+    if impl == "tiled":
+        check_tiled_fits("impl", device, wp.types.type_size_in_bytes(u.dtype), backward=False)
     ckpt, want_ckpt = _or_empty(h_ckpt, 4, dtype, device)
     last, want_last = _or_empty(last_state, 3, dtype, device)
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
@@ -333,8 +370,11 @@ def selective_scan_backward(
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]
-    impl = choose_backward_impl(device) if impl is None else impl
+    itemsize = wp.types.type_size_in_bytes(dtype)
+    impl = choose_backward_impl(device, itemsize) if impl is None else impl
     _check_impl("impl", impl, BACKWARD_IMPLS)
+    if impl == "tiled":
+        check_tiled_fits("impl", device, itemsize, backward=True)
     _check_checkpoints(h_ckpt, u, A)
     has_z = int(z is not None)
     if h_ckpt is None or (has_z and y_pre is None):  # replay the forward for what was not saved

@@ -55,6 +55,7 @@ from .scan_gpu import (
     block_sync,
     exp2,
     load_or_zero,
+    sequence_or_zero,
     shared_get4,
     shared_put,
     staged_element,
@@ -63,7 +64,7 @@ from .scan_gpu import (
     thread_layout,
 )
 
-__all__ = ["LN2", "finish_state_blocks", "row_dot", "sum_batch", "sum_channel_tiles", "tiled_backward", "warp_sync"]
+__all__ = ["BACKWARD_SHARED_ELEMENTS", "LN2", "finish_state_blocks", "row_dot", "sum_batch", "sum_channel_tiles", "tiled_backward", "warp_sync"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -83,6 +84,11 @@ SUM_BUFFER = wp.constant(int(MAX_WARPS) * int(PIECE) * 8 * int(SUM_STRIDE))
 #: flat sizes of the shared buffers: [step, channel] and [warp, step, channel] over a window
 WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
+#: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
+#: against its source by a test): 7 [step, channel] rows, B, C, 2 per-warp sums, the channel-sum buffer;
+#: 88 KB in float32, 176 KB in float64 (more than an A100 or an sm_86/89 card gives a block)
+BACKWARD_SHARED_ELEMENTS = (7 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
+                            + int(SUM_BUFFER))
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
@@ -274,15 +280,10 @@ def tiled_backward(
                 shared_put(sdt, i * CHANNELS + ch, dtv)
             i, ch = staged_element(j, lane, g, c, groups, WINDOW, u_tc)
             if i >= 0:
-                uv = zero
-                if t0 + i < L and d0 + ch < n_dim:
-                    uv = u[b, t0 + i, d0 + ch]
-                shared_put(su, i * CHANNELS + ch, uv)
+                shared_put(su, i * CHANNELS + ch, sequence_or_zero(u, b, t0 + i, d0 + ch))
             i, ch = staged_element(j, lane, g, c, groups, WINDOW, dy_tc)
             if i >= 0:
-                dyv = zero
-                if t0 + i < L and d0 + ch < n_dim:
-                    dyv = dy[b, t0 + i, d0 + ch]
+                dyv = sequence_or_zero(dy, b, t0 + i, d0 + ch)
                 if has_z != 0:
                     shared_put(sdy, i * CHANNELS + ch, dyv)
                 else:
@@ -290,10 +291,7 @@ def tiled_backward(
             if has_z != 0:
                 i, ch = staged_element(j, lane, g, c, groups, WINDOW, z_tc)
                 if i >= 0:
-                    zv = zero
-                    if t0 + i < L and d0 + ch < n_dim:
-                        zv = z[b, t0 + i, d0 + ch]
-                    shared_put(sz, i * CHANNELS + ch, zv)
+                    shared_put(sz, i * CHANNELS + ch, sequence_or_zero(z, b, t0 + i, d0 + ch))
         rb0 = zero
         rb1 = zero
         rc0 = zero

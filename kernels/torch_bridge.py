@@ -181,7 +181,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state, forward_impl, backward_impl):
-        from .scan import checkpoint_shape, choose_backward_impl, selective_scan_forward
+        from .scan import check_tiled_fits, checkpoint_shape, choose_backward_impl, selective_scan_forward
 
         u, delta, z = _sequence_view(u), _sequence_view(delta), _sequence_view(z)  # (B, L, D) views
         A, B, C = A.contiguous(), B.contiguous(), C.contiguous()
@@ -190,7 +190,9 @@ class _SelectiveScanFunction(torch.autograd.Function):
         grad = any(ctx.needs_input_grad)
         y = u.new_empty(u.shape)  # time-major
         # the sequential backward reads dt; the tiled one recomputes it from delta
-        keep_dt = grad and (backward_impl or choose_backward_impl(warp_device(u))) == "sequential"
+        keep_dt = grad and (backward_impl or choose_backward_impl(warp_device(u), u.element_size())) == "sequential"
+        if grad and backward_impl == "tiled":  # fail here, not in the middle of the backward
+            check_tiled_fits("backward_impl", warp_device(u), u.element_size(), backward=True)
         dt = u.new_empty(u.shape) if keep_dt else None
         y_pre = u.new_empty(u.shape) if z is not None and grad else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None

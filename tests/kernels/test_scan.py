@@ -366,6 +366,51 @@ def test_bad_impl_raises():
     assert MAX_GROUPS == 8
 
 
+def test_tiled_shared_memory_sizes_match_kernel_sources():
+    """The launcher's shared-memory sizes are the sums of the kernels' own ``wp.tile_zeros`` buffers."""
+    import inspect
+    import re
+
+    from egoflow_warp.kernels import scan_gpu, scan_gpu_backward
+    from egoflow_warp.kernels.scan import tiled_shared_bytes
+
+    def elements(kernel, module):
+        names = re.findall(r"wp\.tile_zeros\(shape=\((\w+),\)", inspect.getsource(kernel.func))
+        assert names, "no shared buffers found: the pattern no longer matches the kernel source"
+        return sum(int(getattr(module, n, getattr(scan_gpu, n, None))) for n in names)
+
+    forward = elements(scan_gpu.tiled_forward, scan_gpu)
+    backward = elements(scan_gpu_backward.tiled_backward, scan_gpu_backward)
+    assert (forward, backward) == (scan_gpu.FORWARD_SHARED_ELEMENTS, scan_gpu_backward.BACKWARD_SHARED_ELEMENTS)
+    assert tiled_shared_bytes(4) == (4 * forward, 4 * backward) and tiled_shared_bytes(8) == (8 * forward, 8 * backward)
+
+
+def test_tiled_backward_falls_back_where_its_shared_memory_does_not_fit():
+    from egoflow_warp.kernels.scan import choose_backward_impl, tiled_fits, tiled_shared_bytes
+
+    assert tiled_shared_bytes(4) == (17408, 88064) and tiled_shared_bytes(8) == (34816, 176128)
+    # opt-in shared memory per block: H100 227 KB, A100 163 KB, sm_86/89 99 KB, sm_75 64 KB
+    assert tiled_fits(232448, 8) == (True, True)
+    assert tiled_fits(166912, 4) == (True, True) and tiled_fits(166912, 8) == (True, False)
+    assert tiled_fits(101376, 4) == (True, True) and tiled_fits(101376, 8) == (True, False)
+    assert tiled_fits(65536, 4) == (True, False)
+    assert choose_backward_impl("cpu", 8) == "sequential"
+
+
+@pytest.mark.cuda
+def test_cuda_backward_choice_follows_shared_memory():
+    import warp as wp
+    from egoflow_warp.kernels.scan import choose_backward_impl, tiled_fits
+
+    limit = wp.get_device("cuda").max_shared_memory_per_block
+    for itemsize in (4, 8):
+        assert choose_backward_impl("cuda", itemsize) == ("tiled" if tiled_fits(limit, itemsize)[1] else "sequential")
+    t = {k: v.cuda().double() for k, v in _good().items()}
+    if not tiled_fits(limit, 8)[1]:
+        with pytest.raises(ValueError, match="^backward_impl='tiled'"):
+            selective_scan(t["u"].requires_grad_(), t["delta"], t["A"], t["B"], t["C"], backward_impl="tiled")
+
+
 @pytest.mark.cuda
 def test_cuda_device_mismatch_raises():
     t = _good()
