@@ -130,17 +130,17 @@ def choose_backward_impl(device, itemsize: int | None = None) -> str:
     return "tiled"
 
 
-def check_tiled_fits(name: str, device, itemsize: int, backward: bool) -> None:
-    """A clear error, instead of a failed launch, when a forced tiled kernel cannot fit the device."""
+def check_tiled_fits(name: str, device, itemsize: int) -> None:
+    """A clear error, instead of a failed launch, when a forced tiled backward cannot fit the device.
+
+    (Only the backward can: the forward needs 17 / 35 KB, within every CUDA device's block.)"""
     dev = wp.get_device(device)
-    if dev.is_cpu:
+    if dev.is_cpu or tiled_fits(dev.max_shared_memory_per_block, itemsize)[1]:
         return
-    need = tiled_shared_bytes(itemsize)[int(backward)]
-    if need > dev.max_shared_memory_per_block:
-        raise ValueError(
-            f"{name}='tiled': the tiled {'backward' if backward else 'forward'} needs {need} bytes of shared memory "
-            f"per block in {8 * itemsize}-bit floats, {dev.alias} allows {dev.max_shared_memory_per_block}; "
-            f"use 'sequential' (or None: chosen per device) or float32")
+    raise ValueError(
+        f"{name}='tiled': the tiled backward needs {tiled_shared_bytes(itemsize)[1]} bytes of shared memory "
+        f"per block in {8 * itemsize}-bit floats, {dev.alias} allows {dev.max_shared_memory_per_block}; "
+        f"use 'sequential' (or None: chosen per device) or float32")
 
 
 def tiled_groups(n_state: int) -> int:
@@ -287,8 +287,6 @@ def _forward(u, delta, A, B, C, y, *, D, z, delta_bias, delta_softplus, dt, y_pr
     _check_checkpoints(h_ckpt, u, A)
     impl = choose_forward_impl(device) if impl is None else impl
     _check_impl("impl", impl, FORWARD_IMPLS)
-    if impl == "tiled":
-        check_tiled_fits("impl", device, wp.types.type_size_in_bytes(u.dtype), backward=False)
     ckpt, want_ckpt = _or_empty(h_ckpt, 4, dtype, device)
     last, want_last = _or_empty(last_state, 3, dtype, device)
     bias, has_bias = _or_empty(delta_bias, 1, dtype, device)
@@ -374,7 +372,7 @@ def selective_scan_backward(
     impl = choose_backward_impl(device, itemsize) if impl is None else impl
     _check_impl("impl", impl, BACKWARD_IMPLS)
     if impl == "tiled":
-        check_tiled_fits("impl", device, itemsize, backward=True)
+        check_tiled_fits("impl", device, itemsize)
     _check_checkpoints(h_ckpt, u, A)
     has_z = int(z is not None)
     if h_ckpt is None or (has_z and y_pre is None):  # replay the forward for what was not saved
@@ -422,8 +420,8 @@ def selective_scan_backward(
         _launch_tiled(
             tiled_backward, dim=plan.grid(batch), block_dim=plan.block_dim,
             inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, time_contiguous(u),
-                    time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
-                    dC_part],
+                    time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), dy, h_ckpt, q_end, has_q_end,
+                    direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part, dC_part],
             device=device,
         )
     if not direct:  # several state blocks: add their sums and finish du, ddelta, dz, dD, ddelta_bias in one pass

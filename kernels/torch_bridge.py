@@ -192,7 +192,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
         # the sequential backward reads dt; the tiled one recomputes it from delta
         keep_dt = grad and (backward_impl or choose_backward_impl(warp_device(u), u.element_size())) == "sequential"
         if grad and backward_impl == "tiled":  # fail here, not in the middle of the backward
-            check_tiled_fits("backward_impl", warp_device(u), u.element_size(), backward=True)
+            check_tiled_fits("backward_impl", warp_device(u), u.element_size())
         dt = u.new_empty(u.shape) if keep_dt else None
         y_pre = u.new_empty(u.shape) if z is not None and grad else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
