@@ -238,27 +238,28 @@ LAYOUT_CASES = [
 
 @pytest.mark.parametrize("layouts", LAYOUT_CASES, ids=["-".join(c) for c in LAYOUT_CASES])
 @pytest.mark.parametrize("impls", [("tiled", "tiled"), ("sequential", "sequential")], ids=["tiled", "sequential"])
-def test_input_layouts_match_reference_float64(layouts, impls):
+def test_input_layouts_match_reference_float64(layouts, impls, device):
     """Outputs and every gradient whatever the memory layout of u, delta, z and dy (dim 33: a part-empty
-    channel tile; L 37: a part-empty chunk and window)."""
+    channel tile; L 37: a part-empty chunk and window), on each device, against the CPU reference."""
     tensors, kwargs, flags = make_inputs(2, 33, 7, 37, opts=OPTION_SETS["all"], seed=11)
     ref_out, ref_grads = run_with_grads(selective_scan_ref, tensors, kwargs, flags)
     u_layout, delta_layout, z_layout, dy_layout = layouts
-    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in {**tensors, **kwargs}.items()}
+    leaves = {k: v.detach().to(device).requires_grad_(True) for k, v in {**tensors, **kwargs}.items()}
     views = dict(leaves, u=_in_layout(leaves["u"], u_layout), delta=_in_layout(leaves["delta"], delta_layout),
                  z=_in_layout(leaves["z"], z_layout))
     assert views["u"].data_ptr() != 0 and (u_layout != "time_major" or views["u"].transpose(1, 2).is_contiguous())
     out = selective_scan(*(views[k] for k in ("u", "delta", "A", "B", "C")), **{k: views[k] for k in kwargs}, **flags,
                          forward_impl=impls[0], backward_impl=impls[1])
     gen = torch.Generator().manual_seed(1)  # the upstream gradient of run_with_grads, in dy's layout
-    weights = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in out]
+    weights = [torch.randn(o.shape, generator=gen, dtype=torch.float64).to(device) for o in out]
     y = out[0] if dy_layout == "time_major" else out[0].contiguous()  # .contiguous(): a (batch, dim, L) dy
     loss = (y * weights[0]).sum() + (out[1] * weights[1]).sum()
     grads = dict(zip(leaves, torch.autograd.grad(loss, list(leaves.values()))))
     for i, (o, r) in enumerate(zip(out, ref_out)):
-        assert_close(o.detach(), r, rtol=1e-10, atol=1e-12, what=f"output {i} {layouts}")
+        assert o.device.type == device.type
+        assert_close(o.detach().cpu(), r, rtol=1e-10, atol=1e-12, what=f"output {i} {layouts}")
     for name, r in ref_grads.items():
-        assert_close(grads[name], r, rtol=1e-10, atol=1e-12, what=f"d{name} {layouts}")
+        assert_close(grads[name].cpu(), r, rtol=1e-10, atol=1e-12, what=f"d{name} {layouts}")
 
 
 def _good():
