@@ -322,7 +322,7 @@ def tiled_backward(
                     dyv = sdy[i * CHANNELS + c]
                     zv = sz[i * CHANNELS + c]
                     shared_put(sg, i * CHANNELS + c, dyv * silu(zv))
-                    if sblock == 0 and direct != 0 and t0 + i < L and d < n_dim:  # else backward_prepare writes dz
+                    if direct != 0 and t0 + i < L and d < n_dim:  # else finish_state_blocks writes dz
                         dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
         block_sync()
         # the states before each PIECE of the window: the checkpoint, advanced piece by piece

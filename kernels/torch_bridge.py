@@ -156,7 +156,7 @@ def _sequence_view(t: torch.Tensor | None) -> torch.Tensor | None:
     if t is None:
         return None
     v = t.transpose(1, 2)
-    if (v.stride(2) == 1 or v.stride(1) == 1) and min(v.stride()) >= 0:
+    if v.stride(2) == 1 or v.stride(1) == 1:
         return v
     return v.contiguous()
 
