@@ -14,10 +14,11 @@ whole sequence, the CPU default) and ``"tiled"`` (:mod:`.scan_gpu`, :mod:`.scan_
 Shapes (note the **time-major** sequences, unlike the torch API): ``u, delta, z, y: (batch, L, dim)``,
 ``A: (dim, N)``, ``B, C: (batch, N, L)``, ``D, delta_bias: (dim,)``, ``last_state: (batch, dim, N)``;
 float32 or float64.  ``A, B, C, D, delta_bias`` and every output are contiguous; the input
-sequences ``u, delta, z, dy`` may also be strided views: the ``tiled`` kernels stage each one along
+sequences ``u, delta, z, dy`` may also be strided views.  The ``tiled`` forward stages each one along
 its contiguous axis (:func:`time_contiguous`), so a ``(batch, dim, L)`` tensor passed as its
-transposed view is read in whole sectors without a copy (the ``sequential`` schedule indexes any
-strides, fastest on time-major memory).
+transposed view is read in whole sectors without a copy; the ``tiled`` backward and the
+``sequential`` schedule index any strides but are fastest on time-major memory (the torch bridge
+copies its sequences time-major before a tiled backward).
 Temporaries come from ``wp.empty`` on the current stream and are released on return.
 """
 
@@ -32,7 +33,7 @@ import warp as wp
 from .scan_backward import backward_prepare, lane_backward, lane_backward_finish
 from .scan_forward import STATE_GROUP, WINDOW, delta_prepare, scan_finish, scan_output
 from .scan_gpu import CHANNELS, FORWARD_SHARED_ELEMENTS, MAX_WARPS, STATES, tiled_forward
-from .scan_gpu_backward import BACKWARD_SHARED_ELEMENTS, finish_state_blocks, sum_batch, sum_channel_tiles, tiled_backward
+from .scan_gpu_backward import BACKWARD_SHARED_ELEMENTS, sum_batch, sum_channel_tiles, sum_state_blocks, tiled_backward
 from .tape_utils import accumulate_into, active_tape
 
 __all__ = [
@@ -120,7 +121,7 @@ def choose_backward_impl(device, itemsize: int | None = None) -> str:
 
     On a GPU the sequential schedule's atomics into ``dB``/``dC`` contend across all channels.  With
     ``itemsize`` (bytes per float) given, a GPU whose blocks cannot hold the tiled backward's shared
-    memory (float64 needs 176 KB: more than an A100 or an sm_86/89 card allows) gets ``"sequential"``.
+    memory (float64 needs 84 KB: more than an sm_75 card allows) gets ``"sequential"``.
     """
     dev = wp.get_device(device)
     if dev.is_cpu:
@@ -419,15 +420,21 @@ def selective_scan_backward(
     with _cpu_blocks(device):
         _launch_tiled(
             tiled_backward, dim=plan.grid(batch), block_dim=plan.block_dim,
-            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, time_contiguous(u),
-                    time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), dy, h_ckpt, q_end, has_q_end,
-                    direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part, dC_part],
+            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus,
+                    dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
+                    dC_part],
             device=device,
         )
-    if not direct:  # several state blocks: add their sums and finish du, ddelta, dz, dD, ddelta_bias in one pass
-        _launch(finish_state_blocks, dim=(batch, -(-length // WINDOW), dim),
-                inputs=[s_part, u, delta, bias, use_softplus, dy, z_arr, has_z, pre, d_arr, du, ddelta, dz_arr, dD_arr,
-                        dbias_arr], device=device)
+    if not direct:  # several state blocks: add their sums, then the sequential schedule's finish
+        _launch(sum_state_blocks, dim=(batch, length, dim), inputs=[s_part, u, delta, bias, use_softplus, du, ddelta],
+                device=device)
+        g = dy
+        if has_z:
+            g = wp.empty((batch, length, dim), dtype=dtype, device=device)
+            _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
+        _launch(lane_backward_finish, dim=(batch, dim),
+                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
+                device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dB_part, dB], device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dC_part, dC], device=device)
     _launch(sum_batch, dim=(n_state, dim), inputs=[dA_part, dA], device=device)

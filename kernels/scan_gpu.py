@@ -155,8 +155,8 @@ _GET4_F64 = _GET4.format(vec="double2", n=2, T="float64",
                          loads="const double2 v0 = p[0], v1 = p[1]; return wp::vec_t<4, wp::float64>(v0.x, v0.y, v1.x, v1.y);")
 
 
-# (a native function with a generic tile argument cannot declare a return type: the B/C buffers of both
-# kernels therefore share one shape, STATE_ROWS, and these overloads are concrete)
+# (a native function with a generic tile argument cannot declare a return type: these overloads are
+# concrete, on the B/C buffers' shape STATE_ROWS)
 @wp.func_native(_GET4_F32)
 def shared_get4(t: wp.tile(dtype=wp.float32, shape=(int(STATE_ROWS),)), i: int) -> wp.vec4f:
     """``t[i : i + 4]`` of a B/C buffer as one 128-bit load (``i`` a multiple of 4): a thread's 4 states at a step."""

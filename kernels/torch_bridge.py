@@ -213,10 +213,14 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, dy, dlast=None):
-        from .scan import selective_scan_backward
+        from .scan import choose_backward_impl, selective_scan_backward
 
         u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # (B, L, D) views
         dy = _sequence_view(dy)
+        if (ctx.backward_impl or choose_backward_impl(warp_device(u), u.element_size())) == "tiled":
+            # the tiled backward reads each step's channels as one line per warp: time-major copies of
+            # (batch, dim, L) memory (a no-op for time-major tensors); the tiled forward reads either in place
+            u, delta, z, dy = (None if t is None else t.contiguous() for t in (u, delta, z, dy))
         du, ddelta = u.new_empty(u.shape), u.new_empty(u.shape)  # time-major, like every output
         dA = torch.empty_like(A)
         dB, dC = torch.empty_like(B), torch.empty_like(C)

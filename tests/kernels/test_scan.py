@@ -376,9 +376,15 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
     from egoflow_warp.kernels.scan import tiled_shared_bytes
 
     def elements(kernel, module):
-        names = re.findall(r"wp\.tile_zeros\(shape=\((\w+),\)", inspect.getsource(kernel.func))
-        assert names, "no shared buffers found: the pattern no longer matches the kernel source"
-        return sum(int(getattr(module, n, getattr(scan_gpu, n, None))) for n in names)
+        shapes = re.findall(r"wp\.tile_zeros\(shape=\(([\w, ]+)\)", inspect.getsource(kernel.func))
+        assert shapes, "no shared buffers found: the pattern no longer matches the kernel source"
+        total = 0
+        for shape in shapes:  # "(N,)" or "(M, N, ...)": named constants of the kernel's module or of scan_gpu
+            size = 1
+            for n in filter(None, (x.strip() for x in shape.split(","))):
+                size *= int(getattr(module, n, getattr(scan_gpu, n, None)))
+            total += size
+        return total
 
     forward = elements(scan_gpu.tiled_forward, scan_gpu)
     backward = elements(scan_gpu_backward.tiled_backward, scan_gpu_backward)
@@ -389,12 +395,12 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
 def test_tiled_backward_falls_back_where_its_shared_memory_does_not_fit():
     from egoflow_warp.kernels.scan import choose_backward_impl, tiled_fits, tiled_shared_bytes
 
-    assert tiled_shared_bytes(4) == (17408, 88064) and tiled_shared_bytes(8) == (34816, 176128)
+    assert tiled_shared_bytes(4) == (17408, 43008) and tiled_shared_bytes(8) == (34816, 86016)
     # opt-in shared memory per block: H100 227 KB, A100 163 KB, sm_86/89 99 KB, sm_75 64 KB
-    assert tiled_fits(232448, 8) == (True, True)
-    assert tiled_fits(166912, 4) == (True, True) and tiled_fits(166912, 8) == (True, False)
-    assert tiled_fits(101376, 4) == (True, True) and tiled_fits(101376, 8) == (True, False)
-    assert tiled_fits(65536, 4) == (True, False)
+    assert tiled_fits(232448, 8) == (True, True) and tiled_fits(166912, 8) == (True, True)
+    assert tiled_fits(101376, 8) == (True, True)
+    assert tiled_fits(65536, 4) == (True, True) and tiled_fits(65536, 8) == (True, False)
+    assert tiled_fits(40000, 4) == (True, False)
     assert choose_backward_impl("cpu", 8) == "sequential"
 
 
