@@ -51,7 +51,7 @@ import warp as wp
 
 from .scan_forward import WINDOW, sigmoid, softplus
 
-__all__ = ["CHANNELS", "CHUNK", "FORWARD_SHARED_ELEMENTS", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "sequence_or_zero", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
+__all__ = ["CHANNELS", "CHUNK", "FORWARD_SHARED_ELEMENTS", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
            "thread_layout", "threads_per_block", "tiled_forward"]
 
 # hand-written adjoints only (the backward kernels): no generated adjoint code
@@ -189,14 +189,6 @@ def load_or_zero(x: wp.array(dtype=Any), i: int):
     """``x[i]``, or 0 when ``x`` is empty (an optional input not given)."""
     if x.shape[0] > 0:
         return x[i]
-    return x.dtype(0.0)
-
-
-@wp.func
-def sequence_or_zero(x: wp.array3d(dtype=Any), b: int, t: int, d: int):
-    """``x[b, t, d]`` of a ``(batch, L, dim)`` sequence, or 0 past its last step or channel."""
-    if t < x.shape[1] and d < x.shape[2]:
-        return x[b, t, d]
     return x.dtype(0.0)
 
 
