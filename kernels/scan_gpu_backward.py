@@ -8,10 +8,7 @@ The thread walks the sequence backwards one ``WINDOW`` (16 steps) at a time.  Pe
 stages the window's ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) and the ``B``/``C``
 rows into shared memory, each thread loading its own rows and elements with plain loads that are all
 issued together (one memory latency a window, hidden by the block's other warps and the SM's second
-block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Shared
-memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` adds a block barrier
-after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
-a window are all it needs.  Each
+block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Each
 thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
 state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
 the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
@@ -51,7 +48,6 @@ from .scan_gpu import (
     block_sync,
     exp2,
     load_or_zero,
-    shared_put,
     staged_row,
     step_size,
     thread_layout,
@@ -67,14 +63,11 @@ PIECE = wp.constant(4)
 PIECES = wp.constant(int(WINDOW) // int(PIECE))
 #: values a thread keeps for one piece's reverse steps
 REPLAY = wp.constant(int(PIECE) * int(STATES))
-#: flat sizes of the shared buffers (1-D, indexed by hand): [step, channel], [state row, step] and
-#: [warp, step, channel] over a window
-WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
-ROWS_WINDOW = wp.constant(int(MAX_ROWS) * int(WINDOW))
-WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 #: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
-#: against its source by a test): dt, dt * u, g, B, C and the 2 per-warp sums; 42 KB in float32, 84 KB in float64
-BACKWARD_SHARED_ELEMENTS = 3 * int(WINDOW_CHANNELS) + 2 * int(ROWS_WINDOW) + 2 * int(WARP_WINDOW_CHANNELS)
+#: against its source by a test): dt, dt * u and g as [step, channel], B and C as [state row, step], 2 per-warp
+#: sums as [warp, step, channel]; 42 KB in float32, 84 KB in float64
+BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW) * int(CHANNELS) + 2 * int(MAX_ROWS) * int(WINDOW)
+                            + 2 * int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
@@ -156,10 +149,10 @@ def silu(z: Any):
 def advance(h: Any, a: Any, sdt: Any, sdu: Any, sB: Any, g: int, c: int, r0: int):
     """The states after the ``PIECE`` steps of rows ``r0 ...`` of a window's shared tiles, from ``h``."""
     for i in range(PIECE):
-        dtv = sdt[(r0 + i) * CHANNELS + c]
-        duv = sdu[(r0 + i) * CHANNELS + c]
+        dtv = sdt[r0 + i, c]
+        duv = sdu[r0 + i, c]
         for k in range(STATES):
-            h[k] = exp2(dtv * a[k]) * h[k] + duv * sB[(g * STATES + k) * WINDOW + r0 + i]
+            h[k] = exp2(dtv * a[k]) * h[k] + duv * sB[g * STATES + k, r0 + i]
     return h
 
 
@@ -213,16 +206,13 @@ def tiled_backward(
                 q[k] = q_end[b, dc, n0 + k]
     bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
-    # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
-    # the two block_sync()s of a window order every write before its reads, and a window's reads of the
-    # per-warp sums before the next window's writes
-    sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
-    sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
-    sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
-    sB = wp.tile_zeros(shape=(ROWS_WINDOW,), dtype=u.dtype, storage="shared")  # [state row, step]
-    sC = wp.tile_zeros(shape=(ROWS_WINDOW,), dtype=u.dtype, storage="shared")
-    red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
-    red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+    sdt = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt
+    sdu = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt * u
+    sg = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dy * silu(z)
+    sB = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
+    sC = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
+    red1 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
+    red2 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
     # registers: what the finish of the current window needs
     cu = wp.vector(dtype=u.dtype, length=WINDOW)
     craw = wp.vector(dtype=u.dtype, length=WINDOW)
@@ -254,9 +244,9 @@ def tiled_backward(
                         gv = dyv * silu(zv)
                         if sblock == 0 and direct != 0:  # else backward_prepare writes dz
                             dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
-                shared_put(sdt, i * CHANNELS + c, dtv)
-                shared_put(sdu, i * CHANNELS + c, dtv * uv)
-                shared_put(sg, i * CHANNELS + c, gv)
+                sdt[i, c] = dtv
+                sdu[i, c] = dtv * uv
+                sg[i, c] = gv
                 cu[j] = uv
                 craw[j] = raw
                 cg[j] = gv
@@ -271,11 +261,10 @@ def tiled_backward(
             if t0 + ib + 8 < L:
                 rb1 = Bm[b, nbc, t0 + ib + 8]
                 rc1 = Cm[b, nbc, t0 + ib + 8]
-        rowb = (g * STATES + kb) * WINDOW
-        shared_put(sB, rowb + ib, rb0)
-        shared_put(sB, rowb + ib + 8, rb1)
-        shared_put(sC, rowb + ib, rc0)
-        shared_put(sC, rowb + ib + 8, rc1)
+        sB[g * STATES + kb, ib] = rb0
+        sB[g * STATES + kb, ib + 8] = rb1
+        sC[g * STATES + kb, ib] = rc0
+        sC[g * STATES + kb, ib + 8] = rc1
         h0 = wp.vector(dtype=u.dtype, length=STATES)
         for k in range(STATES):
             if n0 + k < N:
@@ -299,26 +288,26 @@ def tiled_backward(
             hs = wp.vector(dtype=u.dtype, length=REPLAY)
             es = wp.vector(dtype=u.dtype, length=REPLAY)
             for i in range(PIECE):
-                dtv = sdt[(r0 + i) * CHANNELS + c]
-                duv = sdu[(r0 + i) * CHANNELS + c]
+                dtv = sdt[r0 + i, c]
+                duv = sdu[r0 + i, c]
                 for k in range(STATES):
                     e = exp2(dtv * a[k])
                     hs[i * STATES + k] = h[k]
                     es[i * STATES + k] = e
-                    h[k] = e * h[k] + duv * sB[(g * STATES + k) * WINDOW + r0 + i]
+                    h[k] = e * h[k] + duv * sB[g * STATES + k, r0 + i]
             for ii in range(PIECE):
                 i = PIECE - 1 - ii
-                dtv = sdt[(r0 + i) * CHANNELS + c]
-                duv = sdu[(r0 + i) * CHANNELS + c]
-                gv = sg[(r0 + i) * CHANNELS + c]
+                dtv = sdt[r0 + i, c]
+                duv = sdu[r0 + i, c]
+                gv = sg[r0 + i, c]
                 terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
                 acc1 = zero
                 acc2 = zero
                 for k in range(STATES):
-                    bv = sB[(g * STATES + k) * WINDOW + r0 + i]
+                    bv = sB[g * STATES + k, r0 + i]
                     hp = hs[i * STATES + k]
                     e = es[i * STATES + k]
-                    dh = gv * sC[(g * STATES + k) * WINDOW + r0 + i] + q[k]
+                    dh = gv * sC[g * STATES + k, r0 + i] + q[k]
                     acc1 += dh * bv
                     qk = e * dh
                     q[k] = qk
@@ -327,8 +316,8 @@ def tiled_backward(
                     dA_acc[k] = dA_acc[k] + dtv * rh
                     terms[k] = dh * duv
                     terms[k + 4] = gv * (e * hp + duv * bv)
-                shared_put(red1, (g * WINDOW + r0 + i) * CHANNELS + c, acc1)
-                shared_put(red2, (g * WINDOW + r0 + i) * CHANNELS + c, acc2)
+                red1[g, r0 + i, c] = acc1
+                red2[g, r0 + i, c] = acc2
                 total = lane_sums(terms)
                 jb = (c >> 2) & 7
                 t = t0 + r0 + i
@@ -348,8 +337,8 @@ def tiled_backward(
                 s2 = zero
                 for v in range(MAX_WARPS):
                     if v < groups:
-                        s1 += red1[(v * WINDOW + i) * CHANNELS + c]
-                        s2 += red2[(v * WINDOW + i) * CHANNELS + c]
+                        s1 += red1[v, i, c]
+                        s2 += red2[v, i, c]
                 s2 = s2 * u.dtype(LN2)
                 if direct != 0:
                     du[b, t0 + i, d] = step_size(craw[j], use_softplus) * s1 + skip * cg[j]
