@@ -175,8 +175,8 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     The kernels index ``(batch, L, dim)`` sequences; (batch, dim, L) inputs are passed as transposed
     views without a copy when their channel or time axis is contiguous (both kinds are read in whole
-    sectors by the tiled kernels; other layouts are copied once), and outputs are returned as
-    (batch, dim, L) views of time-major memory.
+    sectors by the tiled forward; other layouts are copied once; the tiled backward gets time-major
+    copies), and outputs are returned as (batch, dim, L) views of time-major memory.
     """
 
     @staticmethod
@@ -189,10 +189,12 @@ class _SelectiveScanFunction(torch.autograd.Function):
         batch, length, dim = u.shape
         grad = any(ctx.needs_input_grad)
         y = u.new_empty(u.shape)  # time-major
-        # the sequential backward reads dt; the tiled one recomputes it from delta
-        keep_dt = grad and (backward_impl or choose_backward_impl(warp_device(u), u.element_size())) == "sequential"
         if grad and backward_impl == "tiled":  # fail here, not in the middle of the backward
             check_tiled_fits("backward_impl", warp_device(u), u.element_size())
+        # resolved once: it decides what the forward keeps and how the backward reads its sequences
+        backward_impl = backward_impl or choose_backward_impl(warp_device(u), u.element_size())
+        # the sequential backward reads dt; the tiled one recomputes it from delta
+        keep_dt = grad and backward_impl == "sequential"
         dt = u.new_empty(u.shape) if keep_dt else None
         y_pre = u.new_empty(u.shape) if z is not None and grad else None
         last = u.new_empty(batch, dim, A.shape[1]) if return_last_state else None
@@ -213,11 +215,11 @@ class _SelectiveScanFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, dy, dlast=None):
-        from .scan import choose_backward_impl, selective_scan_backward
+        from .scan import selective_scan_backward
 
         u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # (B, L, D) views
         dy = _sequence_view(dy)
-        if (ctx.backward_impl or choose_backward_impl(warp_device(u), u.element_size())) == "tiled":
+        if ctx.backward_impl == "tiled":
             # the tiled backward reads each step's channels as one line per warp: time-major copies of
             # (batch, dim, L) memory (a no-op for time-major tensors); the tiled forward reads either in place
             u, delta, z, dy = (None if t is None else t.contiguous() for t in (u, delta, z, dy))
