@@ -200,6 +200,15 @@ def _or_empty(a: wp.array | None, ndim: int, dtype, device) -> tuple[wp.array, i
     return (a, 1) if a is not None else (_empty_like_dims(ndim, dtype, device), 0)
 
 
+def _gate_adjoint(dy: wp.array, z: wp.array | None, y_pre: wp.array | None, dz: wp.array | None, dtype, device) -> wp.array:
+    """``g = dL/d y_pre`` (batch, L, dim) through the gate ``y = y_pre * silu(z)``, writing ``dz``; ``dy`` itself without ``z``."""
+    if z is None:
+        return dy
+    g = wp.empty(dy.shape, dtype=dtype, device=device)
+    _launch(backward_prepare, dim=dy.shape, inputs=[dy, z, y_pre, 1, g, dz], device=device)
+    return g
+
+
 def _check_impl(name: str, impl: str | None, choices: tuple[str, ...]) -> None:
     if impl is not None and impl not in choices:
         raise ValueError(f"{name}: expected one of {choices} or None, got {impl!r}")
@@ -392,20 +401,23 @@ def selective_scan_backward(
         if a is not None:
             a.zero_()
     use_softplus = int(bool(delta_softplus))
+
+    def finish_outside_recurrence(g: wp.array) -> None:
+        """The skip term, the softplus and the bias (``lane_backward_finish``), from ``g`` = dL/d y_pre."""
+        _launch(lane_backward_finish, dim=(batch, dim),
+                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
+                device=device)
+
     if impl == "sequential":
         if dt is None:
             dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
             _launch(delta_prepare, dim=(batch, length, dim), inputs=[delta, bias, has_bias, use_softplus, dt], device=device)
-        g = wp.empty((batch, length, dim), dtype=dtype, device=device) if has_z else dy
-        if has_z:
-            _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
+        g = _gate_adjoint(dy, z, y_pre, dz, dtype, device)
         for a in (du, ddelta, dB, dC):
             a.zero_()
         _launch(lane_backward, dim=(batch, -(-n_state // STATE_GROUP), dim),
                 inputs=[u, dt, A, B, C, g, h_ckpt, q_end, has_q_end, du, ddelta, dA, dB, dC], device=device)
-        _launch(lane_backward_finish, dim=(batch, dim),
-                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
-                device=device)
+        finish_outside_recurrence(g)
         return
     plan = _TiledPlan.of(dim, n_state)
     direct = int(plan.state_blocks == 1)
@@ -428,13 +440,7 @@ def selective_scan_backward(
     if not direct:  # several state blocks: add their sums, then the sequential schedule's finish
         _launch(sum_state_blocks, dim=(batch, length, dim), inputs=[s_part, u, delta, bias, use_softplus, du, ddelta],
                 device=device)
-        g = dy
-        if has_z:
-            g = wp.empty((batch, length, dim), dtype=dtype, device=device)
-            _launch(backward_prepare, dim=(batch, length, dim), inputs=[dy, z, y_pre, 1, g, dz], device=device)
-        _launch(lane_backward_finish, dim=(batch, dim),
-                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
-                device=device)
+        finish_outside_recurrence(_gate_adjoint(dy, z, y_pre, dz, dtype, device))
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dB_part, dB], device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dC_part, dC], device=device)
     _launch(sum_batch, dim=(n_state, dim), inputs=[dA_part, dA], device=device)

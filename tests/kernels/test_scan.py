@@ -378,13 +378,9 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
     def elements(kernel, module):
         shapes = re.findall(r"wp\.tile_zeros\(shape=\(([\w, ]+)\)", inspect.getsource(kernel.func))
         assert shapes, "no shared buffers found: the pattern no longer matches the kernel source"
-        total = 0
-        for shape in shapes:  # "(N,)" or "(M, N, ...)": named constants of the kernel's module or of scan_gpu
-            size = 1
-            for n in filter(None, (x.strip() for x in shape.split(","))):
-                size *= int(getattr(module, n, getattr(scan_gpu, n, None)))
-            total += size
-        return total
+        # each shape is "(N,)" or "(M, N, ...)" of named constants of the kernel's module or of scan_gpu
+        return sum(math.prod(int(getattr(module, n, getattr(scan_gpu, n, None))) for n in filter(None, (x.strip() for x in shape.split(","))))
+                   for shape in shapes)
 
     forward = elements(scan_gpu.tiled_forward, scan_gpu)
     backward = elements(scan_gpu_backward.tiled_backward, scan_gpu_backward)
