@@ -36,6 +36,13 @@ per state, the ``expf`` fix-up code, a global load per B/C value) at 254 registe
 module is compiled with ``fast_math``).  Loads past ``N`` or ``L`` are skipped (zeros); steps past
 ``L`` in the last chunk run with ``dt = 0`` (state unchanged) and their outputs are not stored.
 
+Addressing: global memory is read and written through :func:`offset3` / :func:`offset4` byte offsets
+and :func:`load_at` / :func:`store_at`, not ``x[i, j, k]``, which wraps every negative index per axis
+and re-multiplies 32-bit indices by the strides on each access (15-20 instructions a load in the
+machine code); each staging slot keeps a running byte offset, advanced once a chunk.  Lane, warp and
+chunk splits use shifts and masks (Warp's ``//`` on signed integers is a floor division with a sign
+fix-up), and shared indices are kept provably non-negative so the tile reads carry no wrap either.
+
 Device: written for CUDA; the same kernel runs on CPU as Warp's cooperative fibers (the launcher sets
 ``wp.config.enable_cpu_blocks``), slowly, so that it is tested on machines without a GPU; the CPU
 fibers switch only at barriers, so a barrier missing between a write and a read by another thread
@@ -51,8 +58,9 @@ import warp as wp
 
 from .scan_forward import WINDOW, sigmoid, softplus
 
-__all__ = ["CHANNELS", "CHUNK", "FORWARD_SHARED_ELEMENTS", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_or_zero", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
-           "thread_layout", "threads_per_block", "tiled_forward"]
+__all__ = ["CHANNELS", "CHUNK", "FORWARD_SHARED_ELEMENTS", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_at", "load_or_zero",
+           "offset3", "offset4", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
+           "store_at", "thread_layout", "threads_per_block", "tiled_forward"]
 
 # hand-written adjoints only (the backward kernels): no generated adjoint code
 wp.set_module_options({"enable_backward": False})
@@ -69,6 +77,8 @@ MAX_WARPS = wp.constant(8)
 MAX_ROWS = wp.constant(int(MAX_WARPS) * int(STATES))
 # each thread stages one B and one C value a chunk: a warp's STATES rows x CHUNK steps are its 32 lanes
 assert int(STATES) * int(CHUNK) == 32
+# lanes, warps, chunks and windows are split with shifts and masks (32 lanes, chunks of 8, windows of 16)
+assert int(CHANNELS) == 32 and int(CHUNK) == 8 and int(WINDOW) == 16
 # a thread's states at one step are read as one 4-vector (shared_get4)
 assert int(STATES) == 4
 #: flat sizes of the forward's shared buffers: [step, channel], [step, state row], [warp, step, channel]
@@ -141,6 +151,69 @@ def shared_put(t: Any, i: int, v: wp.float64):  # noqa: F811 (float64 overload)
     ...
 
 
+# Global memory through byte offsets: Warp's ``x[i, j, k]`` wraps every negative index (a compare and an add
+# per axis) and multiplies 32-bit indices by the strides on each access; the kernels' indices are never
+# negative, and a slot's offset along the sequence is its offset at t = 0 plus t times the time stride.
+_OFFSET3 = "return wp::int64(i) * x.strides[0] + wp::int64(j) * x.strides[1] + wp::int64(k) * x.strides[2];"
+_OFFSET4 = ("return wp::int64(i) * x.strides[0] + wp::int64(j) * x.strides[1] + wp::int64(k) * x.strides[2]"
+            " + wp::int64(l) * x.strides[3];")
+_LOAD_AT = "return *wp::data_at_byte_offset(x, offset);"
+
+
+@wp.func_native(_OFFSET3)
+def offset3(x: wp.array3d(dtype=wp.float32), i: int, j: int, k: int) -> wp.int64:
+    """Byte offset of ``x[i, j, k]`` (indices ``>= 0``; no wrap), as a 64-bit integer."""
+    ...
+
+
+@wp.func_native(_OFFSET3)
+def offset3(x: wp.array3d(dtype=wp.float64), i: int, j: int, k: int) -> wp.int64:  # noqa: F811 (float64 overload)
+    """Float64 overload of :func:`offset3`."""
+    ...
+
+
+@wp.func_native(_OFFSET4)
+def offset4(x: wp.array4d(dtype=wp.float32), i: int, j: int, k: int, l: int) -> wp.int64:  # noqa: E741
+    """Byte offset of ``x[i, j, k, l]`` (indices ``>= 0``; no wrap)."""
+    ...
+
+
+@wp.func_native(_OFFSET4)
+def offset4(x: wp.array4d(dtype=wp.float64), i: int, j: int, k: int, l: int) -> wp.int64:  # noqa: E741, F811
+    """Float64 overload of :func:`offset4`."""
+    ...
+
+
+@wp.func_native(_LOAD_AT)
+def load_at(x: wp.array3d(dtype=wp.float32), offset: wp.int64) -> wp.float32:
+    """The element of ``x`` at byte ``offset`` (from :func:`offset3`)."""
+    ...
+
+
+@wp.func_native(_LOAD_AT)
+def load_at(x: wp.array3d(dtype=wp.float64), offset: wp.int64) -> wp.float64:  # noqa: F811 (float64 overload)
+    """Float64 overload of :func:`load_at`."""
+    ...
+
+
+@wp.func_native(_LOAD_AT)
+def load_at(x: wp.array4d(dtype=wp.float32), offset: wp.int64) -> wp.float32:  # noqa: F811 (4-D overload)
+    """4-D overload of :func:`load_at` (from :func:`offset4`)."""
+    ...
+
+
+@wp.func_native(_LOAD_AT)
+def load_at(x: wp.array4d(dtype=wp.float64), offset: wp.int64) -> wp.float64:  # noqa: F811
+    """4-D float64 overload of :func:`load_at`."""
+    ...
+
+
+@wp.func_native("*wp::data_at_byte_offset(x, offset) = v;")
+def store_at(x: Any, offset: wp.int64, v: Any):
+    """``x`` at byte ``offset`` = ``v`` (from :func:`offset3` / :func:`offset4`)."""
+    ...
+
+
 _GET4 = """
 #if defined(__CUDA_ARCH__)
     const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);  // {n} x 128-bit shared load
@@ -177,9 +250,10 @@ def thread_layout(lane: int, dtile: int, sblock: int, n_dim: int):
     channel, so that lanes past it compute a copy and store nothing), ``g`` its warp (state group),
     ``n0`` its first state, ``groups`` the warps of the block.
     """
-    groups = threads_per_block() // CHANNELS
-    c = lane % CHANNELS
-    g = lane // CHANNELS
+    # shifts and masks, not // and %: Warp's // rounds toward minus infinity, a sign fix-up per use
+    groups = threads_per_block() >> 5
+    c = lane & (CHANNELS - 1)
+    g = lane >> 5
     d = dtile * CHANNELS + c
     return c, g, d, wp.min(d, n_dim - 1), sblock * groups * STATES + g * STATES, groups
 
@@ -209,13 +283,14 @@ def staged_element(j: int, lane: int, g: int, c: int, groups: int, rows: int, ti
     memory (``time_contiguous == 0``) the lanes of warp ``g`` take the 32 channels of rows ``g, g +
     groups, ...``; with time contiguous (a ``(batch, dim, L)`` tensor seen as ``(batch, L, dim)``)
     consecutive lanes take consecutive steps of one channel (``rows`` steps, then the next channel).
+    ``rows`` is :data:`CHUNK` (the time-contiguous split is a shift by 3).
     """
     if time_contiguous == 0:
         return staged_row(j, g, groups, rows), c
     e = lane + j * groups * CHANNELS
     if j * groups * CHANNELS < rows * CHANNELS and e < rows * CHANNELS:
-        ch = e // rows
-        return e - ch * rows, ch
+        ch = e >> 3  # e // CHUNK, rows == CHUNK
+        return e & (CHUNK - 1), ch
     return -1, 0
 
 
@@ -258,8 +333,8 @@ def tiled_forward(
     c, g, d, dc, n0, groups = thread_layout(lane, dtile, sblock, n_dim)
     zero = u.dtype(0.0)
     # the B/C element this thread stages each chunk: state row (c // CHUNK) of its warp, step c % CHUNK
-    kb = c // CHUNK
-    ib = c - kb * CHUNK
+    kb = c >> 3  # c // CHUNK
+    ib = c & (CHUNK - 1)
     nb = n0 + kb
     nbc = wp.min(nb, N - 1)
     a = wp.vector(dtype=u.dtype, length=STATES)  # A * log2(e)
@@ -287,18 +362,48 @@ def tiled_forward(
     rc = zero
     # the delta_bias of each staging slot's channel (the slots' channels do not change along the sequence)
     sbias = wp.vector(dtype=u.dtype, length=CHUNK)
+    # byte offsets of each staging slot, and of this thread's B / C element, in the chunk being prefetched
+    # (advanced by a chunk's byte stride each chunk: one 64-bit add, no multiply, no reload of a stride)
+    chunk_d = offset3(delta, 0, CHUNK, 0)
+    chunk_u = offset3(u, 0, CHUNK, 0)
+    chunk_z = offset3(z, 0, CHUNK, 0)
+    chunk_b = offset3(Bm, 0, 0, CHUNK)
+    chunk_c = offset3(Cm, 0, 0, CHUNK)
+    od = wp.vector(dtype=wp.int64, length=CHUNK)
+    ou = wp.vector(dtype=wp.int64, length=CHUNK)
+    oz = wp.vector(dtype=wp.int64, length=CHUNK)
     for j in range(CHUNK):
         i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
         if i >= 0:
             sbias[j] = load_or_zero(delta_bias, wp.min(d0 + ch, n_dim - 1))
+            od[j] = offset3(delta, b, i, wp.min(d0 + ch, n_dim - 1)) - chunk_d  # at t = -CHUNK: the first pass adds it
+        i, ch = staged_element(j, lane, g, c, groups, CHUNK, u_tc)
+        if i >= 0:
+            ou[j] = offset3(u, b, i, wp.min(d0 + ch, n_dim - 1)) - chunk_u
+        i, ch = staged_element(j, lane, g, c, groups, CHUNK, z_tc)
+        if i >= 0 and has_z != 0:
+            oz[j] = offset3(z, b, i, wp.min(d0 + ch, n_dim - 1)) - chunk_z
+    ob = offset3(Bm, b, nbc, ib) - chunk_b
+    oc = offset3(Cm, b, nbc, ib) - chunk_c
+    # outputs: this thread's channel at t = 0 (y, y_pre; partial sums), its first checkpointed state
+    step_y = offset3(y, 0, 1, 0)
+    oy = offset3(y, b, 0, dc)
+    step_pre = offset3(y_pre, 0, 1, 0)
+    opre = offset3(y_pre, b, 0, dc)
+    step_part = offset4(y_part, 0, 0, 1, 0)
+    opart = offset4(y_part, sblock, b, 0, dc)
+    window_ck = offset4(h_ckpt, 0, 1, 0, 0)
+    state_ck = offset4(h_ckpt, 0, 0, 1, 0)
+    ock = offset4(h_ckpt, b, 0, n0, dc)
     for t0 in range(-CHUNK, L, CHUNK):  # the first pass only prefetches chunk 0
         if t0 >= 0:
-            if want_ckpt != 0 and d < n_dim and t0 % WINDOW == 0:
+            if want_ckpt != 0 and d < n_dim and (t0 & (WINDOW - 1)) == 0:
                 for k in range(STATES):
                     if n0 + k < N:
-                        h_ckpt[b, t0 // WINDOW, n0 + k, d] = h[k]
+                        store_at(h_ckpt, ock + wp.int64(k) * state_ck, h[k])
+                ock = ock + window_ck
             # stage chunk t0: dt = softplus(delta + bias) (0 past L: those steps leave h unchanged), u, z, B, C
-            half = ((t0 // CHUNK) % 2) * CHUNK_CHANNELS
+            half = ((t0 >> 3) & 1) * CHUNK_CHANNELS
             for j in range(CHUNK):
                 i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
                 if i >= 0:
@@ -320,22 +425,30 @@ def tiled_forward(
         t1 = t0 + CHUNK
         for j in range(CHUNK):
             i, ch = staged_element(j, lane, g, c, groups, CHUNK, delta_tc)
-            if i >= 0 and t1 + i < L:
-                rd[j] = delta[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
+            if i >= 0:
+                od[j] = od[j] + chunk_d
+                if t1 + i < L:
+                    rd[j] = load_at(delta, od[j])
             i, ch = staged_element(j, lane, g, c, groups, CHUNK, u_tc)
-            if i >= 0 and t1 + i < L:
-                ru[j] = u[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
+            if i >= 0:
+                ou[j] = ou[j] + chunk_u
+                if t1 + i < L:
+                    ru[j] = load_at(u, ou[j])
             if has_z != 0:
                 i, ch = staged_element(j, lane, g, c, groups, CHUNK, z_tc)
-                if i >= 0 and t1 + i < L:
-                    rz[j] = z[b, t1 + i, wp.min(d0 + ch, n_dim - 1)]
+                if i >= 0:
+                    oz[j] = oz[j] + chunk_z
+                    if t1 + i < L:
+                        rz[j] = load_at(z, oz[j])
+        ob = ob + chunk_b
+        oc = oc + chunk_c
         rb = zero
         rc = zero
         if nb < N and t1 + ib < L:
-            rb = Bm[b, nbc, t1 + ib]
-            rc = Cm[b, nbc, t1 + ib]
+            rb = load_at(Bm, ob)
+            rc = load_at(Cm, oc)
         if t0 >= 0:
-            half = ((t0 // CHUNK) % 2) * CHUNK_CHANNELS
+            half = ((t0 >> 3) & 1) * CHUNK_CHANNELS
             for i in range(CHUNK):
                 dtv = sdt[i * CHANNELS + c]
                 duv = dtv * su[half + i * CHANNELS + c]
@@ -352,19 +465,22 @@ def tiled_forward(
             for j in range(CHUNK):
                 i = staged_row(j, g, groups, CHUNK)
                 if i >= 0 and t0 + i < L and d < n_dim:
+                    # (i & 7 == i here: the mask shows the compiler the shared indices are >= 0, which drops
+                    # the negative-index wrap Warp emits on every tile read)
+                    row = (i & (CHUNK - 1)) * CHANNELS + c
                     s = zero
                     for w in range(MAX_WARPS):
                         if w < groups:
-                            s += red[(w * CHUNK + i) * CHANNELS + c]
+                            s += red[w * CHUNK_CHANNELS + row]
                     if direct != 0:
-                        yv = s + skip * su[half + i * CHANNELS + c]
+                        yv = s + skip * su[half + row]
                         if want_pre != 0:
-                            y_pre[b, t0 + i, d] = yv
+                            store_at(y_pre, opre + wp.int64(t0 + i) * step_pre, yv)
                         if has_z != 0:
-                            yv = gated(yv, sz[half + i * CHANNELS + c])
-                        y[b, t0 + i, d] = yv
+                            yv = gated(yv, sz[half + row])
+                        store_at(y, oy + wp.int64(t0 + i) * step_y, yv)
                     else:
-                        y_part[sblock, b, t0 + i, d] = s
+                        store_at(y_part, opart + wp.int64(t0 + i) * step_part, s)
     if want_last != 0 and d < n_dim:
         for k in range(STATES):
             if n0 + k < N:

@@ -6,9 +6,13 @@ Same adjoint as :mod:`.scan_backward` (the formulas are there).  Launched like t
 
 The thread walks the sequence backwards one ``WINDOW`` (16 steps) at a time.  Per window the block
 stages the window's ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) and the ``B``/``C``
-rows into shared memory, each thread loading its own rows and elements with plain loads that are all
+rows into shared memory (``B``/``C`` as ``[step, state row]``: a thread's 4 states at a step are one
+128-bit read), each thread loading its own rows and elements with plain loads that are all
 issued together (one memory latency a window, hidden by the block's other warps and the SM's second
-block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Each
+block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Shared
+memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` adds a block barrier
+after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
+a window are all it needs.  Each
 thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
 state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
 the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
@@ -28,6 +32,9 @@ nothing to the sums over channels.  The sums:
 * over batch and time (``dA``): in registers over time, one partial per batch element, summed by
   :data:`sum_batch`.  ``dD`` and ``ddelta_bias``: per-thread sums over its rows, one atomic add each.
 
+Global memory goes through the byte-offset helpers of :mod:`.scan_gpu` (no per-axis negative-index
+wrap), like the forward.
+
 On CPU the kernel runs as Warp's cooperative fibers (slowly, for testing): :func:`lane_sums` then
 exchanges the lanes' values through memory between two block barriers.
 """
@@ -44,12 +51,19 @@ from .scan_gpu import (
     LOG2E,
     MAX_ROWS,
     MAX_WARPS,
+    STATE_ROWS,
     STATES,
     block_sync,
     exp2,
+    load_at,
     load_or_zero,
+    offset3,
+    offset4,
+    shared_get4,
+    shared_put,
     staged_row,
     step_size,
+    store_at,
     thread_layout,
 )
 
@@ -63,11 +77,13 @@ PIECE = wp.constant(4)
 PIECES = wp.constant(int(WINDOW) // int(PIECE))
 #: values a thread keeps for one piece's reverse steps
 REPLAY = wp.constant(int(PIECE) * int(STATES))
+#: flat sizes of the shared buffers (1-D, indexed by hand): [step, channel], [step, state row] (``STATE_ROWS``:
+#: a thread's 4 states at a step are one 128-bit load) and [warp, step, channel] over a window
+WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
+WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 #: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
-#: against its source by a test): dt, dt * u and g as [step, channel], B and C as [state row, step], 2 per-warp
-#: sums as [warp, step, channel]; 42 KB in float32, 84 KB in float64
-BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW) * int(CHANNELS) + 2 * int(MAX_ROWS) * int(WINDOW)
-                            + 2 * int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
+#: against its source by a test): dt, dt * u, g, B, C and the 2 per-warp sums; 42 KB in float32, 84 KB in float64
+BACKWARD_SHARED_ELEMENTS = 3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
@@ -149,10 +165,11 @@ def silu(z: Any):
 def advance(h: Any, a: Any, sdt: Any, sdu: Any, sB: Any, g: int, c: int, r0: int):
     """The states after the ``PIECE`` steps of rows ``r0 ...`` of a window's shared tiles, from ``h``."""
     for i in range(PIECE):
-        dtv = sdt[r0 + i, c]
-        duv = sdu[r0 + i, c]
+        dtv = sdt[(r0 + i) * CHANNELS + c]
+        duv = sdu[(r0 + i) * CHANNELS + c]
+        bv = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
         for k in range(STATES):
-            h[k] = exp2(dtv * a[k]) * h[k] + duv * sB[g * STATES + k, r0 + i]
+            h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
     return h
 
 
@@ -192,8 +209,8 @@ def tiled_backward(
     c, g, d, dc, n0, groups = thread_layout(lane, dtile, sblock, n_dim)
     zero = u.dtype(0.0)
     # the two B/C elements this thread stages each window: state row c // 8 of its warp, steps c % 8 and c % 8 + 8
-    kb = c // 8
-    ib = c - kb * 8
+    kb = c >> 3  # c // 8
+    ib = c & 7
     nb = n0 + kb
     nbc = wp.min(nb, N - 1)
     a = wp.vector(dtype=u.dtype, length=STATES)  # A * log2(e)
@@ -206,13 +223,16 @@ def tiled_backward(
                 q[k] = q_end[b, dc, n0 + k]
     bias = load_or_zero(delta_bias, dc)
     skip = load_or_zero(D, dc)
-    sdt = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt
-    sdu = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dt * u
-    sg = wp.tile_zeros(shape=(WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # dy * silu(z)
-    sB = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
-    sC = wp.tile_zeros(shape=(MAX_ROWS, WINDOW), dtype=u.dtype, storage="shared")
-    red1 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
-    red2 = wp.tile_zeros(shape=(MAX_WARPS, WINDOW, CHANNELS), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+    # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
+    # the two block_sync()s of a window order every write before its reads, and a window's reads of the
+    # per-warp sums before the next window's writes
+    sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
+    sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
+    sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
+    sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")  # [step, state row]
+    sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+    red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
+    red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
     # registers: what the finish of the current window needs
     cu = wp.vector(dtype=u.dtype, length=WINDOW)
     craw = wp.vector(dtype=u.dtype, length=WINDOW)
@@ -234,19 +254,20 @@ def tiled_backward(
                 dtv = zero
                 gv = zero
                 if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
-                    raw = delta[b, t0 + i, d] + bias
-                    uv = u[b, t0 + i, d]
-                    dyv = dy[b, t0 + i, d]
+                    raw = load_at(delta, offset3(delta, b, t0 + i, d)) + bias
+                    uv = load_at(u, offset3(u, b, t0 + i, d))
+                    dyv = load_at(dy, offset3(dy, b, t0 + i, d))
                     dtv = step_size(raw, use_softplus)
                     gv = dyv
                     if has_z != 0:
-                        zv = z[b, t0 + i, d]
+                        zv = load_at(z, offset3(z, b, t0 + i, d))
                         gv = dyv * silu(zv)
                         if sblock == 0 and direct != 0:  # else backward_prepare writes dz
-                            dz[b, t0 + i, d] = dyv * gate_slope(zv, y_pre[b, t0 + i, d])
-                sdt[i, c] = dtv
-                sdu[i, c] = dtv * uv
-                sg[i, c] = gv
+                            pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
+                            store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
+                shared_put(sdt, i * CHANNELS + c, dtv)
+                shared_put(sdu, i * CHANNELS + c, dtv * uv)
+                shared_put(sg, i * CHANNELS + c, gv)
                 cu[j] = uv
                 craw[j] = raw
                 cg[j] = gv
@@ -255,20 +276,24 @@ def tiled_backward(
         rc0 = zero
         rc1 = zero
         if nb < N:
+            ob = offset3(Bm, b, nbc, t0 + ib)
+            oc = offset3(Cm, b, nbc, t0 + ib)
             if t0 + ib < L:
-                rb0 = Bm[b, nbc, t0 + ib]
-                rc0 = Cm[b, nbc, t0 + ib]
+                rb0 = load_at(Bm, ob)
+                rc0 = load_at(Cm, oc)
             if t0 + ib + 8 < L:
-                rb1 = Bm[b, nbc, t0 + ib + 8]
-                rc1 = Cm[b, nbc, t0 + ib + 8]
-        sB[g * STATES + kb, ib] = rb0
-        sB[g * STATES + kb, ib + 8] = rb1
-        sC[g * STATES + kb, ib] = rc0
-        sC[g * STATES + kb, ib + 8] = rc1
+                rb1 = load_at(Bm, ob + offset3(Bm, 0, 0, 8))
+                rc1 = load_at(Cm, oc + offset3(Cm, 0, 0, 8))
+        rowb = ib * MAX_ROWS + g * STATES + kb  # [step, state row]: steps ib and ib + 8 of state row kb
+        shared_put(sB, rowb, rb0)
+        shared_put(sB, rowb + 8 * MAX_ROWS, rb1)
+        shared_put(sC, rowb, rc0)
+        shared_put(sC, rowb + 8 * MAX_ROWS, rc1)
         h0 = wp.vector(dtype=u.dtype, length=STATES)
+        ock = offset4(h_ckpt, b, w, n0, dc)
         for k in range(STATES):
             if n0 + k < N:
-                h0[k] = h_ckpt[b, w, n0 + k, dc]
+                h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
         block_sync()
         # the states before each PIECE of the window: the checkpoint, advanced piece by piece
         h1 = advance(h0, a, sdt, sdu, sB, g, c, 0)
@@ -288,26 +313,29 @@ def tiled_backward(
             hs = wp.vector(dtype=u.dtype, length=REPLAY)
             es = wp.vector(dtype=u.dtype, length=REPLAY)
             for i in range(PIECE):
-                dtv = sdt[r0 + i, c]
-                duv = sdu[r0 + i, c]
+                dtv = sdt[(r0 + i) * CHANNELS + c]
+                duv = sdu[(r0 + i) * CHANNELS + c]
+                bvec = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
                 for k in range(STATES):
                     e = exp2(dtv * a[k])
                     hs[i * STATES + k] = h[k]
                     es[i * STATES + k] = e
-                    h[k] = e * h[k] + duv * sB[g * STATES + k, r0 + i]
+                    h[k] = e * h[k] + duv * bvec[k]
             for ii in range(PIECE):
                 i = PIECE - 1 - ii
-                dtv = sdt[r0 + i, c]
-                duv = sdu[r0 + i, c]
-                gv = sg[r0 + i, c]
+                dtv = sdt[(r0 + i) * CHANNELS + c]
+                duv = sdu[(r0 + i) * CHANNELS + c]
+                gv = sg[(r0 + i) * CHANNELS + c]
                 terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
                 acc1 = zero
                 acc2 = zero
+                bs = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
+                cs = shared_get4(sC, (r0 + i) * MAX_ROWS + g * STATES)
                 for k in range(STATES):
-                    bv = sB[g * STATES + k, r0 + i]
+                    bv = bs[k]
                     hp = hs[i * STATES + k]
                     e = es[i * STATES + k]
-                    dh = gv * sC[g * STATES + k, r0 + i] + q[k]
+                    dh = gv * cs[k] + q[k]
                     acc1 += dh * bv
                     qk = e * dh
                     q[k] = qk
@@ -316,39 +344,42 @@ def tiled_backward(
                     dA_acc[k] = dA_acc[k] + dtv * rh
                     terms[k] = dh * duv
                     terms[k + 4] = gv * (e * hp + duv * bv)
-                red1[g, r0 + i, c] = acc1
-                red2[g, r0 + i, c] = acc2
+                shared_put(red1, (g * WINDOW + r0 + i) * CHANNELS + c, acc1)
+                shared_put(red2, (g * WINDOW + r0 + i) * CHANNELS + c, acc2)
                 total = lane_sums(terms)
                 jb = (c >> 2) & 7
                 t = t0 + r0 + i
                 if (c & 3) == 0 and t < L:
                     if jb < 4:
                         if n0 + jb < N:
-                            dB_part[dtile, b, n0 + jb, t] = total
+                            store_at(dB_part, offset4(dB_part, dtile, b, n0 + jb, t), total)
                     else:
                         if n0 + jb - 4 < N:
-                            dC_part[dtile, b, n0 + jb - 4, t] = total
+                            store_at(dC_part, offset4(dC_part, dtile, b, n0 + jb - 4, t), total)
         block_sync()
         # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
         for j in range(WINDOW):
             i = staged_row(j, g, groups, WINDOW)
             if i >= 0 and t0 + i < L and d < n_dim:
+                # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
+                # the negative-index wrap Warp emits on every tile read)
+                row = (i & (WINDOW - 1)) * CHANNELS + c
                 s1 = zero
                 s2 = zero
                 for v in range(MAX_WARPS):
                     if v < groups:
-                        s1 += red1[v, i, c]
-                        s2 += red2[v, i, c]
+                        s1 += red1[v * WINDOW_CHANNELS + row]
+                        s2 += red2[v * WINDOW_CHANNELS + row]
                 s2 = s2 * u.dtype(LN2)
                 if direct != 0:
-                    du[b, t0 + i, d] = step_size(craw[j], use_softplus) * s1 + skip * cg[j]
+                    store_at(du, offset3(du, b, t0 + i, d), step_size(craw[j], use_softplus) * s1 + skip * cg[j])
                     ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
-                    ddelta[b, t0 + i, d] = ddv
+                    store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
                     dD_acc += cg[j] * cu[j]
                     dbias_acc += ddv
                 else:
-                    s_part[2 * sblock, b, t0 + i, d] = s1
-                    s_part[2 * sblock + 1, b, t0 + i, d] = s2
+                    store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
+                    store_at(s_part, offset4(s_part, 2 * sblock + 1, b, t0 + i, d), s2)
     if d < n_dim:
         for k in range(STATES):
             if n0 + k < N:
