@@ -62,6 +62,7 @@ from .scan_gpu import (
     shared_get4,
     shared_put,
     staged_row,
+    threads_per_block,
     step_size,
     store_at,
     thread_layout,
@@ -83,7 +84,10 @@ WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 #: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
 #: against its source by a test): dt, dt * u, g, B, C and the 2 per-warp sums; 42 KB in float32, 84 KB in float64
-BACKWARD_SHARED_ELEMENTS = 3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
+#: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
+PIECE_STATES = wp.constant((int(PIECES) - 1) * int(STATES) * int(MAX_WARPS) * int(CHANNELS))
+BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
+                            + int(PIECE_STATES))
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
@@ -233,6 +237,11 @@ def tiled_backward(
     sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
     red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
     red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+    # the states before pieces 0, 1, 2 of the window, [piece, state, thread]: this thread's own slots (no barrier);
+    # in shared memory rather than registers, where they spilled
+    sH = wp.tile_zeros(shape=(PIECE_STATES,), dtype=u.dtype, storage="shared")
+    threads = threads_per_block()
+    slot = lane & (MAX_WARPS * CHANNELS - 1)
     # registers: what the finish of the current window needs
     cu = wp.vector(dtype=u.dtype, length=WINDOW)
     craw = wp.vector(dtype=u.dtype, length=WINDOW)
@@ -296,31 +305,32 @@ def tiled_backward(
                 h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
         block_sync()
         # the states before each PIECE of the window: the checkpoint, advanced piece by piece
+        for k in range(STATES):
+            shared_put(sH, k * threads + slot, h0[k])
         h1 = advance(h0, a, sdt, sdu, sB, g, c, 0)
+        for k in range(STATES):
+            shared_put(sH, (STATES + k) * threads + slot, h1[k])
         h2 = advance(h1, a, sdt, sdu, sB, g, c, PIECE)
+        for k in range(STATES):
+            shared_put(sH, (2 * STATES + k) * threads + slot, h2[k])
         h3 = advance(h2, a, sdt, sdu, sB, g, c, 2 * PIECE)
         for pp in range(PIECES):  # unrolled: the pieces from last to first
             p = PIECES - 1 - pp
             r0 = p * PIECE
-            h = h0
-            if p == 1:
-                h = h1
-            elif p == 2:
-                h = h2
-            elif p == 3:
-                h = h3
+            h = h3
+            if p < 3:
+                h = wp.vector(dtype=u.dtype, length=STATES)
+                for k in range(STATES):
+                    h[k] = sH[(p * STATES + k) * threads + slot]
             # replay the piece, keeping h[t-1] and exp(dt A) of every step in registers
             hs = wp.vector(dtype=u.dtype, length=REPLAY)
-            es = wp.vector(dtype=u.dtype, length=REPLAY)
             for i in range(PIECE):
                 dtv = sdt[(r0 + i) * CHANNELS + c]
                 duv = sdu[(r0 + i) * CHANNELS + c]
                 bvec = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
                 for k in range(STATES):
-                    e = exp2(dtv * a[k])
                     hs[i * STATES + k] = h[k]
-                    es[i * STATES + k] = e
-                    h[k] = e * h[k] + duv * bvec[k]
+                    h[k] = exp2(dtv * a[k]) * h[k] + duv * bvec[k]
             for ii in range(PIECE):
                 i = PIECE - 1 - ii
                 dtv = sdt[(r0 + i) * CHANNELS + c]
@@ -334,7 +344,7 @@ def tiled_backward(
                 for k in range(STATES):
                     bv = bs[k]
                     hp = hs[i * STATES + k]
-                    e = es[i * STATES + k]
+                    e = exp2(dtv * a[k])
                     dh = gv * cs[k] + q[k]
                     acc1 += dh * bv
                     qk = e * dh

@@ -391,10 +391,10 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
 def test_tiled_backward_falls_back_where_its_shared_memory_does_not_fit():
     from egoflow_warp.kernels.scan import choose_backward_impl, tiled_fits, tiled_shared_bytes
 
-    assert tiled_shared_bytes(4) == (17408, 43008) and tiled_shared_bytes(8) == (34816, 86016)
+    assert tiled_shared_bytes(4) == (17408, 55296) and tiled_shared_bytes(8) == (34816, 110592)
     # opt-in shared memory per block: H100 227 KB, A100 163 KB, sm_86/89 99 KB, sm_75 64 KB
     assert tiled_fits(232448, 8) == (True, True) and tiled_fits(166912, 8) == (True, True)
-    assert tiled_fits(101376, 8) == (True, True)
+    assert tiled_fits(101376, 4) == (True, True) and tiled_fits(101376, 8) == (True, False)
     assert tiled_fits(65536, 4) == (True, True) and tiled_fits(65536, 8) == (True, False)
     assert tiled_fits(40000, 4) == (True, False)
     assert choose_backward_impl("cpu", 8) == "sequential"
