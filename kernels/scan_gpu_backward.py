@@ -245,7 +245,6 @@ def tiled_backward(
     # registers: what the finish of the current window needs
     cu = wp.vector(dtype=u.dtype, length=WINDOW)
     craw = wp.vector(dtype=u.dtype, length=WINDOW)
-    cg = wp.vector(dtype=u.dtype, length=WINDOW)
     dD_acc = zero
     dbias_acc = zero
     n_win = (L + WINDOW - 1) // WINDOW
@@ -279,7 +278,6 @@ def tiled_backward(
                 shared_put(sg, i * CHANNELS + c, gv)
                 cu[j] = uv
                 craw[j] = raw
-                cg[j] = gv
         rb0 = zero
         rb1 = zero
         rc0 = zero
@@ -382,10 +380,11 @@ def tiled_backward(
                         s2 += red2[v * WINDOW_CHANNELS + row]
                 s2 = s2 * u.dtype(LN2)
                 if direct != 0:
-                    store_at(du, offset3(du, b, t0 + i, d), step_size(craw[j], use_softplus) * s1 + skip * cg[j])
+                    gv = sg[row]  # (this thread staged the row's dt and g: the values, not copies in registers)
+                    store_at(du, offset3(du, b, t0 + i, d), sdt[row] * s1 + skip * gv)
                     ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
                     store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
-                    dD_acc += cg[j] * cu[j]
+                    dD_acc += gv * cu[j]
                     dbias_acc += ddv
                 else:
                     store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
