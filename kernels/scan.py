@@ -121,7 +121,7 @@ def choose_backward_impl(device, itemsize: int | None = None) -> str:
 
     On a GPU the sequential schedule's atomics into ``dB``/``dC`` contend across all channels.  With
     ``itemsize`` (bytes per float) given, a GPU whose blocks cannot hold the tiled backward's shared
-    memory (float64 needs 84 KB: more than an sm_75 card allows) gets ``"sequential"``.
+    memory (float64 needs 108 KB: more than an sm_75, sm_86 or sm_89 card allows) gets ``"sequential"``.
     """
     dev = wp.get_device(device)
     if dev.is_cpu:

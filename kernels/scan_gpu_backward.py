@@ -14,10 +14,12 @@ memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` add
 after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
 a window are all it needs.  Each
 thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
-state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
-the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
-adjoint ``q`` of its states carried in registers across the whole sequence (so ``exp`` is
-evaluated 1.75 times per state-step).  Lanes past the last channel stage zeros, so they add
+state before each :data:`PIECE` of 4 steps (in per-thread shared slots, not registers: there they
+spilled), then takes the pieces from last to first: it replays the piece keeping every ``h[t-1]``
+in registers and runs its reverse steps, evaluating ``exp(dt A)`` again rather than keeping it
+(16 registers fewer, and the spills fall from 212/288 to 80/84 bytes a thread), the adjoint ``q``
+of its states carried in registers across the whole sequence (so ``exp`` is evaluated 2.75 times
+per state-step; the SM's ``MUFU`` rate is 16 a cycle, far from the limit).  Lanes past the last channel stage zeros, so they add
 nothing to the sums over channels.  The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
@@ -72,7 +74,7 @@ __all__ = ["BACKWARD_SHARED_ELEMENTS", "LN2", "lane_sums", "sum_batch", "sum_cha
 
 wp.set_module_options({"enable_backward": False})
 
-#: steps per piece of a window: the piece is replayed, keeping every ``h[t-1]`` and ``exp(dt A)``
+#: steps per piece of a window: the piece is replayed, keeping every ``h[t-1]``
 PIECE = wp.constant(4)
 #: pieces per window
 PIECES = wp.constant(int(WINDOW) // int(PIECE))
@@ -83,7 +85,8 @@ REPLAY = wp.constant(int(PIECE) * int(STATES))
 WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 #: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
-#: against its source by a test): dt, dt * u, g, B, C and the 2 per-warp sums; 42 KB in float32, 84 KB in float64
+#: against its source by a test): dt, dt * u, g, B, C, the 2 per-warp sums and the piece-start states; 54 KB in
+#: float32, 108 KB in float64
 #: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
 PIECE_STATES = wp.constant((int(PIECES) - 1) * int(STATES) * int(MAX_WARPS) * int(CHANNELS))
 BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
