@@ -14,12 +14,16 @@ memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` add
 after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
 a window are all it needs.  Each
 thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
-state before each :data:`PIECE` of 4 steps (in per-thread shared slots, not registers: there they
-spilled), then takes the pieces from last to first: it replays the piece keeping every ``h[t-1]``
-in registers and runs its reverse steps, evaluating ``exp(dt A)`` again rather than keeping it
-(16 registers fewer, and the spills fall from 212/288 to 80/84 bytes a thread), the adjoint ``q``
-of its states carried in registers across the whole sequence (so ``exp`` is evaluated 2.75 times
-per state-step; the SM's ``MUFU`` rate is 16 a cycle, far from the limit).  Lanes past the last channel stage zeros, so they add
+state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
+the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
+adjoint ``q`` of its states carried in registers across the whole sequence (so ``exp`` is
+evaluated 1.75 times per state-step).  Blocks of at most :data:`LEAN_THREADS` = 128 threads (N <=
+16, where each warp also keeps more staged rows for the finish) run *lean*: the piece-start states
+in per-thread shared slots, ``exp(dt A)`` evaluated again in the reverse steps (2.75 times a
+state-step) and the finish's ``dt``/``g`` read back from shared memory, which cuts the 128-register
+cap's spills from 444/672 to 252/356 bytes a thread (sm_90, float32) and ran 14-15% faster on an
+H100 at N = 16; at 256 threads the same changes cut the spills less than they added instructions
+(2% slower), so those blocks keep everything in registers.  Lanes past the last channel stage zeros, so they add
 nothing to the sums over channels.  The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
@@ -88,6 +92,10 @@ WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
 #: against its source by a test): dt, dt * u, g, B, C, the 2 per-warp sums and the piece-start states; 54 KB in
 #: float32, 108 KB in float64
 #: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
+#: blocks of at most this many threads run the backward *lean*: the piece-start states in shared memory and
+#: ``exp(dt A)`` evaluated again in the reverse steps instead of kept in registers (measured on an H100: 14-15%
+#: faster at N = 16, 128 threads, where the 128-register cap spilled most; 2% slower at 256 threads)
+LEAN_THREADS = wp.constant(128)
 PIECE_STATES = wp.constant((int(PIECES) - 1) * int(STATES) * int(MAX_WARPS) * int(CHANNELS))
 BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
                             + int(PIECE_STATES))
@@ -242,12 +250,16 @@ def tiled_backward(
     red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
     # the states before pieces 0, 1, 2 of the window, [piece, state, thread]: this thread's own slots (no barrier);
     # in shared memory rather than registers, where they spilled
+    # (used by blocks of at most LEAN_THREADS threads only; allocated for all: one shared size per precision)
     sH = wp.tile_zeros(shape=(PIECE_STATES,), dtype=u.dtype, storage="shared")
     threads = threads_per_block()
     slot = lane & (MAX_WARPS * CHANNELS - 1)
+    # a compile-time constant (the block size is fixed per compiled module): the branches on it fold away
+    lean = threads <= LEAN_THREADS
     # registers: what the finish of the current window needs
     cu = wp.vector(dtype=u.dtype, length=WINDOW)
     craw = wp.vector(dtype=u.dtype, length=WINDOW)
+    cg = wp.vector(dtype=u.dtype, length=WINDOW)  # (not lean only)
     dD_acc = zero
     dbias_acc = zero
     n_win = (L + WINDOW - 1) // WINDOW
@@ -281,6 +293,8 @@ def tiled_backward(
                 shared_put(sg, i * CHANNELS + c, gv)
                 cu[j] = uv
                 craw[j] = raw
+                if not lean:
+                    cg[j] = gv
         rb0 = zero
         rb1 = zero
         rc0 = zero
@@ -306,32 +320,48 @@ def tiled_backward(
                 h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
         block_sync()
         # the states before each PIECE of the window: the checkpoint, advanced piece by piece
-        for k in range(STATES):
-            shared_put(sH, k * threads + slot, h0[k])
+        # (lean: kept in shared memory instead of registers)
+        if lean:
+            for k in range(STATES):
+                shared_put(sH, k * threads + slot, h0[k])
         h1 = advance(h0, a, sdt, sdu, sB, g, c, 0)
-        for k in range(STATES):
-            shared_put(sH, (STATES + k) * threads + slot, h1[k])
+        if lean:
+            for k in range(STATES):
+                shared_put(sH, (STATES + k) * threads + slot, h1[k])
         h2 = advance(h1, a, sdt, sdu, sB, g, c, PIECE)
-        for k in range(STATES):
-            shared_put(sH, (2 * STATES + k) * threads + slot, h2[k])
+        if lean:
+            for k in range(STATES):
+                shared_put(sH, (2 * STATES + k) * threads + slot, h2[k])
         h3 = advance(h2, a, sdt, sdu, sB, g, c, 2 * PIECE)
         for pp in range(PIECES):  # unrolled: the pieces from last to first
             p = PIECES - 1 - pp
             r0 = p * PIECE
             h = h3
-            if p < 3:
-                h = wp.vector(dtype=u.dtype, length=STATES)
-                for k in range(STATES):
-                    h[k] = sH[(p * STATES + k) * threads + slot]
+            if lean:
+                if p < 3:
+                    h = wp.vector(dtype=u.dtype, length=STATES)
+                    for k in range(STATES):
+                        h[k] = sH[(p * STATES + k) * threads + slot]
+            else:
+                if p == 0:
+                    h = h0
+                elif p == 1:
+                    h = h1
+                elif p == 2:
+                    h = h2
             # replay the piece, keeping h[t-1] and exp(dt A) of every step in registers
             hs = wp.vector(dtype=u.dtype, length=REPLAY)
+            es = wp.vector(dtype=u.dtype, length=REPLAY)  # (not lean only)
             for i in range(PIECE):
                 dtv = sdt[(r0 + i) * CHANNELS + c]
                 duv = sdu[(r0 + i) * CHANNELS + c]
                 bvec = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
                 for k in range(STATES):
+                    e = exp2(dtv * a[k])
                     hs[i * STATES + k] = h[k]
-                    h[k] = exp2(dtv * a[k]) * h[k] + duv * bvec[k]
+                    if not lean:
+                        es[i * STATES + k] = e
+                    h[k] = e * h[k] + duv * bvec[k]
             for ii in range(PIECE):
                 i = PIECE - 1 - ii
                 dtv = sdt[(r0 + i) * CHANNELS + c]
@@ -345,7 +375,9 @@ def tiled_backward(
                 for k in range(STATES):
                     bv = bs[k]
                     hp = hs[i * STATES + k]
-                    e = exp2(dtv * a[k])
+                    e = es[i * STATES + k]
+                    if lean:  # evaluated again rather than kept
+                        e = exp2(dtv * a[k])
                     dh = gv * cs[k] + q[k]
                     acc1 += dh * bv
                     qk = e * dh
@@ -383,8 +415,12 @@ def tiled_backward(
                         s2 += red2[v * WINDOW_CHANNELS + row]
                 s2 = s2 * u.dtype(LN2)
                 if direct != 0:
-                    gv = sg[row]  # (this thread staged the row's dt and g: the values, not copies in registers)
-                    store_at(du, offset3(du, b, t0 + i, d), sdt[row] * s1 + skip * gv)
+                    gv = cg[j]
+                    dtv = step_size(craw[j], use_softplus)
+                    if lean:  # (this thread staged the row's dt and g: the values, not copies in registers)
+                        gv = sg[row]
+                        dtv = sdt[row]
+                    store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
                     ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
                     store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
                     dD_acc += gv * cu[j]
