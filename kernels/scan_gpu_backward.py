@@ -68,10 +68,10 @@ from .scan_gpu import (
     shared_get4,
     shared_put,
     staged_row,
-    threads_per_block,
     step_size,
     store_at,
     thread_layout,
+    threads_per_block,
 )
 
 __all__ = ["BACKWARD_SHARED_ELEMENTS", "LN2", "lane_sums", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
