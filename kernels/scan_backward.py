@@ -38,7 +38,7 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import STATE_GROUP, WINDOW, sigmoid, step_grad
+from .scan_forward import STATE_GROUP, WINDOW, gate_slope, sigmoid, step_grad
 
 __all__ = ["backward_prepare", "lane_backward", "lane_backward_finish"]
 
@@ -60,9 +60,8 @@ def backward_prepare(
     gy = dy[b, t, d]
     if has_z != 0:
         zv = z[b, t, d]
-        s = sigmoid(zv)
-        dz[b, t, d] = gy * y_pre[b, t, d] * s * (dy.dtype(1.0) + zv * (dy.dtype(1.0) - s))
-        gy = gy * zv * s
+        dz[b, t, d] = gy * gate_slope(zv, y_pre[b, t, d])
+        gy = gy * zv * sigmoid(zv)
     g[b, t, d] = gy
 
 

@@ -25,6 +25,7 @@ __all__ = [
     "STATE_GROUP",
     "WINDOW",
     "delta_prepare",
+    "gate_slope",
     "scan_output",
     "sigmoid",
     "softplus",
@@ -69,6 +70,13 @@ def step_grad(grad: Any, delta: wp.array3d(dtype=Any), delta_bias: wp.array(dtyp
 def sigmoid(x: Any):
     """``1 / (1 + exp(-x))``; exp overflow gives the exact limit 0, never NaN."""
     return type(x)(1.0) / (type(x)(1.0) + wp.exp(-x))
+
+
+@wp.func
+def gate_slope(z: Any, y_pre: Any):
+    """``d (y_pre * silu(z)) / dz`` (the gate's derivative, for both backward schedules)."""
+    s = sigmoid(z)
+    return y_pre * s * (type(z)(1.0) + z * (type(z)(1.0) - s))
 
 
 @wp.kernel

@@ -51,7 +51,7 @@ from typing import Any
 
 import warp as wp
 
-from .scan_forward import WINDOW, sigmoid
+from .scan_forward import WINDOW, gate_slope, sigmoid
 from .scan_gpu import (
     CHANNELS,
     LOG2E,
@@ -162,13 +162,6 @@ def softplus_slope(x: Any, use_softplus: int):
     if use_softplus == 0 or x > type(x)(20.0):
         return type(x)(1.0)
     return sigmoid(x)
-
-
-@wp.func
-def gate_slope(z: Any, y_pre: Any):
-    """d (y_pre * silu(z)) / dz."""
-    s = sigmoid(z)
-    return y_pre * s * (type(z)(1.0) + z * (type(z)(1.0) - s))
 
 
 @wp.func

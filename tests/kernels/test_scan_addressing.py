@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
-
 from egoflow_warp.kernels.scan_gpu import load_at, offset3, offset4, store_at
 
 wp.init()  # wp.from_torch needs the runtime before the first launch
