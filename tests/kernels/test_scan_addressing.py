@@ -13,8 +13,9 @@ import pytest
 import torch
 import warp as wp
 from egoflow_warp.kernels.scan_gpu import load_at, offset3, offset4, store_at
+from egoflow_warp.kernels.torch_bridge import init_warp
 
-wp.init()  # wp.from_torch needs the runtime before the first launch
+init_warp()  # wp.from_torch needs the runtime before the first launch
 
 
 @wp.kernel
@@ -36,18 +37,14 @@ def _copy4(src: wp.array4d(dtype=wp.float64), dst: wp.array4d(dtype=wp.float64))
     store_at(dst, offset4(dst, i, j, k, m), load_at(src, offset4(src, i, j, k, m)) - wp.float64(3.0))
 
 
-def _device(device: torch.device) -> str:
-    return "cuda:0" if device.type == "cuda" else "cpu"
-
-
 def test_offset3_matches_strides_of_a_transposed_view(device):
     gen = torch.Generator().manual_seed(7)
     base = torch.randn(3, 5, 7, generator=gen, dtype=torch.float64).to(device)
     src_t = base.transpose(1, 2)  # (3, 7, 5), time axis contiguous: the layout the bridge passes
     src = wp.from_torch(src_t, dtype=wp.float64)
-    dst = wp.zeros(src.shape, dtype=wp.float64, device=_device(device))
-    offs = wp.zeros(src.shape, dtype=wp.int64, device=_device(device))
-    wp.launch(_copy3, dim=src.shape, inputs=[src, dst, offs], device=_device(device))
+    dst = wp.zeros(src.shape, dtype=wp.float64, device=src.device)
+    offs = wp.zeros(src.shape, dtype=wp.int64, device=src.device)
+    wp.launch(_copy3, dim=src.shape, inputs=[src, dst, offs], device=src.device)
     np.testing.assert_array_equal(dst.numpy(), 2.0 * src_t.cpu().numpy())
     i, j, k = np.meshgrid(*(np.arange(n) for n in src.shape), indexing="ij")
     expected = i * src.strides[0] + j * src.strides[1] + k * src.strides[2]
@@ -58,13 +55,13 @@ def test_float32_and_4d_sliced_arrays(device):
     gen = torch.Generator().manual_seed(8)
     x32 = torch.randn(2, 4, 6, generator=gen).to(device).permute(2, 0, 1)  # (6, 2, 4), no axis contiguous in order
     src32 = wp.from_torch(x32, dtype=wp.float32)
-    dst32 = wp.zeros(src32.shape, dtype=wp.float32, device=_device(device))
-    wp.launch(_copy3_f32, dim=src32.shape, inputs=[src32, dst32], device=_device(device))
+    dst32 = wp.zeros(src32.shape, dtype=wp.float32, device=src32.device)
+    wp.launch(_copy3_f32, dim=src32.shape, inputs=[src32, dst32], device=src32.device)
     np.testing.assert_array_equal(dst32.numpy(), x32.cpu().numpy() + 1.0)
     x4 = torch.randn(3, 4, 5, 6, generator=gen, dtype=torch.float64).to(device)[1:, ::2, :, 1:5]  # strided slice
     src4 = wp.from_torch(x4, dtype=wp.float64)
-    dst4 = wp.zeros(src4.shape, dtype=wp.float64, device=_device(device))
-    wp.launch(_copy4, dim=src4.shape, inputs=[src4, dst4], device=_device(device))
+    dst4 = wp.zeros(src4.shape, dtype=wp.float64, device=src4.device)
+    wp.launch(_copy4, dim=src4.shape, inputs=[src4, dst4], device=src4.device)
     np.testing.assert_array_equal(dst4.numpy(), x4.cpu().numpy() - 3.0)
 
 
