@@ -23,8 +23,8 @@ in per-thread shared slots, ``exp(dt A)`` evaluated again in the reverse steps (
 state-step) and the finish's ``dt``/``g`` read back from shared memory, which cuts the 128-register
 cap's spills from 444/672 to 252/356 bytes a thread (sm_90, float32) and ran 14-15% faster on an
 H100 at N = 16; at 256 threads the same changes cut the spills less than they added instructions
-(2% slower), so those blocks keep everything in registers.  Lanes past the last channel stage zeros, so they add
-nothing to the sums over channels.  The sums:
+(2% slower), so those blocks keep everything in registers.  Lanes past the last channel stage
+zeros, so they add nothing to the sums over channels.  The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
   after a second barrier, the warp that staged a row sums it over the warps and finishes it (``dt``,
@@ -88,15 +88,15 @@ REPLAY = wp.constant(int(PIECE) * int(STATES))
 #: a thread's 4 states at a step are one 128-bit load) and [warp, step, channel] over a window
 WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
-#: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
-#: against its source by a test): dt, dt * u, g, B, C, the 2 per-warp sums and the piece-start states; 54 KB in
-#: float32, 108 KB in float64
-#: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
 #: blocks of at most this many threads run the backward *lean*: the piece-start states in shared memory and
 #: ``exp(dt A)`` evaluated again in the reverse steps instead of kept in registers (measured on an H100: 14-15%
 #: faster at N = 16, 128 threads, where the 128-register cap spilled most; 2% slower at 256 threads)
 LEAN_THREADS = wp.constant(128)
+#: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
 PIECE_STATES = wp.constant((int(PIECES) - 1) * int(STATES) * int(MAX_WARPS) * int(CHANNELS))
+#: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
+#: against its source by a test): dt, dt * u, g, B, C, the 2 per-warp sums and the piece-start states; 54 KB in
+#: float32, 108 KB in float64
 BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
                             + int(PIECE_STATES))
 # each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
