@@ -33,13 +33,21 @@ import warp as wp
 from .scan_backward import backward_prepare, lane_backward, lane_backward_finish
 from .scan_forward import STATE_GROUP, WINDOW, delta_prepare, scan_finish, scan_output
 from .scan_gpu import CHANNELS, FORWARD_SHARED_ELEMENTS, MAX_WARPS, STATES, tiled_forward
-from .scan_gpu_backward import BACKWARD_SHARED_ELEMENTS, sum_batch, sum_channel_tiles, sum_state_blocks, tiled_backward
+from .scan_gpu_backward import (
+    HISTORY_STEPS,
+    backward_shared_elements,
+    sum_batch,
+    sum_channel_tiles,
+    sum_state_blocks,
+    tiled_backward,
+)
 from .tape_utils import accumulate_into, active_tape
 
 __all__ = [
     "BACKWARD_IMPLS",
     "FORWARD_IMPLS",
     "MAX_GROUPS",
+    "backward_history",
     "checkpoint_shape",
     "choose_backward_impl",
     "choose_forward_impl",
@@ -104,16 +112,27 @@ def choose_forward_impl(device) -> str:
     return "sequential" if wp.get_device(device).is_cpu else "tiled"
 
 
-def tiled_shared_bytes(itemsize: int) -> tuple[int, int]:
-    """Shared memory per block (bytes) of the tiled forward and backward for ``itemsize``-byte floats
-    (4: float32, 8: float64); independent of the problem size and of the block size."""
-    return FORWARD_SHARED_ELEMENTS * itemsize, BACKWARD_SHARED_ELEMENTS * itemsize
+def tiled_shared_bytes(itemsize: int, groups: int = MAX_GROUPS, history: int = HISTORY_STEPS[-1]) -> tuple[int, int]:
+    """Shared memory per block (bytes) of the tiled forward and backward for ``itemsize``-byte floats (4: float32,
+    8: float64), the backward's in blocks of ``groups`` warps keeping ``history`` steps of states (the defaults,
+    the largest block with the shortest history, are what any tiled backward needs at least); the forward's is
+    independent of the problem and the block size."""
+    return FORWARD_SHARED_ELEMENTS * itemsize, backward_shared_elements(groups, history) * itemsize
 
 
-def tiled_fits(max_shared_bytes: int, itemsize: int) -> tuple[bool, bool]:
-    """Whether the tiled forward / backward fit a device's opt-in shared memory per block."""
-    forward, backward = tiled_shared_bytes(itemsize)
-    return forward <= max_shared_bytes, backward <= max_shared_bytes
+def backward_history(max_shared_bytes: int, itemsize: int, groups: int) -> int | None:
+    """The most steps of states (one of :data:`~.scan_gpu_backward.HISTORY_STEPS`) that a tiled backward block of
+    ``groups`` warps keeps within ``max_shared_bytes`` of shared memory, or ``None`` when none fits."""
+    for history in HISTORY_STEPS:
+        if tiled_shared_bytes(itemsize, groups, history)[1] <= max_shared_bytes:
+            return history
+    return None
+
+
+def tiled_fits(max_shared_bytes: int, itemsize: int, groups: int = MAX_GROUPS) -> tuple[bool, bool]:
+    """Whether the tiled forward / backward (blocks of ``groups`` warps) fit a device's opt-in shared memory per block."""
+    return (FORWARD_SHARED_ELEMENTS * itemsize <= max_shared_bytes,
+            backward_history(max_shared_bytes, itemsize, groups) is not None)
 
 
 def choose_backward_impl(device, itemsize: int | None = None) -> str:
@@ -121,7 +140,7 @@ def choose_backward_impl(device, itemsize: int | None = None) -> str:
 
     On a GPU the sequential schedule's atomics into ``dB``/``dC`` contend across all channels.  With
     ``itemsize`` (bytes per float) given, a GPU whose blocks cannot hold the tiled backward's shared
-    memory (float64 needs 108 KB: more than an sm_75, sm_86 or sm_89 card allows) gets ``"sequential"``.
+    memory (float64 needs at least 116 KB: more than an sm_75, sm_86 or sm_89 card allows) gets ``"sequential"``.
     """
     dev = wp.get_device(device)
     if dev.is_cpu:
@@ -142,6 +161,19 @@ def check_tiled_fits(name: str, device, itemsize: int) -> None:
         f"{name}='tiled': the tiled backward needs {tiled_shared_bytes(itemsize)[1]} bytes of shared memory "
         f"per block in {8 * itemsize}-bit floats, {dev.alias} allows {dev.max_shared_memory_per_block}; "
         f"use 'sequential' (or None: chosen per device) or float32")
+
+
+def _tiled_history(history: int | None, device, itemsize: int, groups: int) -> int:
+    """Steps of states a tiled backward thread keeps: ``history`` checked, or the most that fits the device."""
+    dev = wp.get_device(device)
+    limit = None if dev.is_cpu else dev.max_shared_memory_per_block
+    if history is None:
+        return HISTORY_STEPS[0] if limit is None else backward_history(limit, itemsize, groups)
+    if limit is not None and tiled_shared_bytes(itemsize, groups, history)[1] > limit:
+        raise ValueError(f"tiled_history={history}: the tiled backward's blocks of {groups} warps would need "
+                         f"{tiled_shared_bytes(itemsize, groups, history)[1]} bytes of shared memory, {dev.alias} "
+                         f"allows {limit}; use a shorter history or None")
+    return history
 
 
 def tiled_groups(n_state: int) -> int:
@@ -359,6 +391,7 @@ def selective_scan_backward(
     dlast_state: wp.array | None = None,
     impl: str | None = None,
     h_ckpt: wp.array | None = None,
+    tiled_history: int | None = None,
 ) -> None:
     """Gradients of a loss through :func:`selective_scan_forward`, written into the ``d*`` arrays.
 
@@ -383,6 +416,8 @@ def selective_scan_backward(
     _check_impl("impl", impl, BACKWARD_IMPLS)
     if impl == "tiled":
         check_tiled_fits("impl", device, itemsize)
+    if tiled_history is not None and tiled_history not in HISTORY_STEPS:
+        raise ValueError(f"tiled_history must be one of {HISTORY_STEPS} or None, got {tiled_history!r}")
     _check_checkpoints(h_ckpt, u, A)
     has_z = int(z is not None)
     if h_ckpt is None or (has_z and y_pre is None):  # replay the forward for what was not saved
@@ -420,6 +455,7 @@ def selective_scan_backward(
         finish_outside_recurrence(g)
         return
     plan = _TiledPlan.of(dim, n_state)
+    history = _tiled_history(tiled_history, device, itemsize, plan.groups)
     direct = int(plan.state_blocks == 1)
     z_arr = z if has_z else _empty_like_dims(3, dtype, device)
     pre = y_pre if has_z else _empty_like_dims(3, dtype, device)
@@ -431,7 +467,7 @@ def selective_scan_backward(
     dC_part = wp.empty((plan.d_tiles, batch, n_state, length), dtype=dtype, device=device)
     with _cpu_blocks(device):
         _launch_tiled(
-            tiled_backward, dim=plan.grid(batch), block_dim=plan.block_dim,
+            tiled_backward(plan.groups, history), dim=plan.grid(batch), block_dim=plan.block_dim,
             inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus,
                     dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
                     dC_part],

@@ -47,6 +47,7 @@ exchanges the lanes' values through memory between two block barriers.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import warp as wp
@@ -55,9 +56,6 @@ from .scan_forward import WINDOW, gate_slope, sigmoid
 from .scan_gpu import (
     CHANNELS,
     LOG2E,
-    MAX_ROWS,
-    MAX_WARPS,
-    STATE_ROWS,
     STATES,
     block_sync,
     exp2,
@@ -65,44 +63,17 @@ from .scan_gpu import (
     load_or_zero,
     offset3,
     offset4,
-    shared_get4,
     shared_put,
     staged_row,
     step_size,
     store_at,
     thread_layout,
-    threads_per_block,
 )
 
-__all__ = ["BACKWARD_SHARED_ELEMENTS", "LN2", "lane_sums", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
+__all__ = ["HISTORY_STEPS", "LN2", "backward_shared_elements", "lane_sums", "sum_batch", "sum_channel_tiles",
+           "sum_state_blocks", "tiled_backward"]
 
 wp.set_module_options({"enable_backward": False})
-
-#: steps per piece of a window: the piece is replayed, keeping every ``h[t-1]``
-PIECE = wp.constant(4)
-#: pieces per window
-PIECES = wp.constant(int(WINDOW) // int(PIECE))
-#: values a thread keeps for one piece's reverse steps
-REPLAY = wp.constant(int(PIECE) * int(STATES))
-#: flat sizes of the shared buffers (1-D, indexed by hand): [step, channel], [step, state row] (``STATE_ROWS``:
-#: a thread's 4 states at a step are one 128-bit load) and [warp, step, channel] over a window
-WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
-WARP_WINDOW_CHANNELS = wp.constant(int(MAX_WARPS) * int(WINDOW) * int(CHANNELS))
-#: blocks of at most this many threads run the backward *lean*: the piece-start states in shared memory and
-#: ``exp(dt A)`` evaluated again in the reverse steps instead of kept in registers (measured on an H100: 14-15%
-#: faster at N = 16, 128 threads, where the 128-register cap spilled most; 2% slower at 256 threads)
-LEAN_THREADS = wp.constant(128)
-#: flat size of the per-thread piece-start states kept in shared memory: [piece 0..2, state, thread]
-PIECE_STATES = wp.constant((int(PIECES) - 1) * int(STATES) * int(MAX_WARPS) * int(CHANNELS))
-#: shared-memory elements per block of :data:`tiled_backward` (the sum of its ``wp.tile_zeros`` buffers, checked
-#: against its source by a test): dt, dt * u, g, B, C, the 2 per-warp sums and the piece-start states; 54 KB in
-#: float32, 108 KB in float64
-BACKWARD_SHARED_ELEMENTS = (3 * int(WINDOW_CHANNELS) + 2 * int(STATE_ROWS) + 2 * int(WARP_WINDOW_CHANNELS)
-                            + int(PIECE_STATES))
-# each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
-assert int(STATES) * int(WINDOW) == 64
-#: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
-LN2 = 0.6931471805599453
 
 _LANE_SUMS = """
 #if defined(__CUDA_ARCH__)
@@ -156,6 +127,80 @@ def lane_sums(v: wp.types.vector(length=8, dtype=wp.float64)) -> wp.float64:  # 
     ...
 
 
+#: steps of a window whose states each thread keeps in shared memory at once, from most to fewest: the launcher
+#: takes the first whose block fits the device (:func:`backward_history`).  With the whole window (16) a window
+#: is advanced from its checkpoint once and never replayed; with 8 or 4 the window runs as 2 or 4 segments, each
+#: advanced again from the checkpoint (1.5 or 2.5 forward steps a step)
+HISTORY_STEPS = (16, 8, 4)
+#: flat size of the [step, channel] buffers over a window (dt, dt * u, g)
+WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
+# each thread stages two B and two C values a window: a warp's STATES rows x WINDOW steps are 2 x its 32 lanes
+assert int(STATES) * int(WINDOW) == 64
+#: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
+LN2 = 0.6931471805599453
+
+
+def backward_shared_elements(groups: int, history: int) -> int:
+    """Shared-memory elements of one block of :func:`tiled_backward` ``(groups, history)`` (a test checks them
+    against the kernel's ``wp.tile_zeros`` buffers): ``dt``, ``dt * u`` and ``g`` ([step, channel]), ``B`` and
+    ``C`` ([step, state row]), the two per-warp sums ([warp, step, channel]) and the states of ``history``
+    steps ([step, thread, state]).  Float32 bytes for 8 warps: 106 / 74 / 58 KB for a history of 16 / 8 / 4."""
+    threads = int(CHANNELS) * groups
+    return (3 * int(WINDOW_CHANNELS) + 2 * int(WINDOW) * groups * int(STATES) + 2 * groups * int(WINDOW_CHANNELS)
+            + history * threads * int(STATES))
+
+
+# 128-bit shared loads and stores of a thread's 4 states: native functions need concrete tile types, so one
+# overload per buffer shape the kernels allocate (the B/C rows of 1-8 warps, the histories)
+_GET4 = """
+#if defined(__CUDA_ARCH__)
+    const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);
+    {loads}
+#else
+    const wp::{T}* p = t.data.ptr + i;
+    return wp::vec_t<4, wp::{T}>(p[0], p[1], p[2], p[3]);
+#endif
+"""
+_PUT4 = """
+#if defined(__CUDA_ARCH__)
+    {vec}* p = reinterpret_cast<{vec}*>(t.data.ptr + i);
+    {stores}
+#else
+    for (int k = 0; k < 4; ++k)
+        t.data.ptr[i + k] = v[k];
+#endif
+"""
+_GET4_F32 = _GET4.format(vec="float4", T="float32", loads="const float4 v = p[0]; return wp::vec_t<4, wp::float32>(v.x, v.y, v.z, v.w);")
+_GET4_F64 = _GET4.format(vec="double2", T="float64",
+                         loads="const double2 v0 = p[0], v1 = p[1]; return wp::vec_t<4, wp::float64>(v0.x, v0.y, v1.x, v1.y);")
+_PUT4_F32 = _PUT4.format(vec="float4", stores="p[0] = make_float4(v[0], v[1], v[2], v[3]);")
+_PUT4_F64 = _PUT4.format(vec="double2", stores="p[0] = make_double2(v[0], v[1]); p[1] = make_double2(v[2], v[3]);")
+
+_SHAPE = 0  # the shape of the overload being declared (read by the annotations below when each is declared)
+for _SHAPE in sorted({int(WINDOW) * gr * int(STATES) for gr in (1, 2, 4, 8)}
+                     | {h * int(CHANNELS) * gr * int(STATES) for h in HISTORY_STEPS for gr in (1, 2, 4, 8)}):
+
+    @wp.func_native(_GET4_F32)
+    def shared_get4(t: wp.tile(dtype=wp.float32, shape=(_SHAPE,)), i: int) -> wp.vec4f:
+        """``t[i : i + 4]`` as one 128-bit shared load (``i`` a multiple of 4)."""
+        ...
+
+    @wp.func_native(_GET4_F64)
+    def shared_get4(t: wp.tile(dtype=wp.float64, shape=(_SHAPE,)), i: int) -> wp.vec4d:  # noqa: F811
+        """Float64 overload of :func:`shared_get4` (two 128-bit loads)."""
+        ...
+
+    @wp.func_native(_PUT4_F32)
+    def shared_put4(t: wp.tile(dtype=wp.float32, shape=(_SHAPE,)), i: int, v: wp.vec4f):
+        """``t[i : i + 4] = v`` as one 128-bit shared store, without a block barrier (``i`` a multiple of 4)."""
+        ...
+
+    @wp.func_native(_PUT4_F64)
+    def shared_put4(t: wp.tile(dtype=wp.float64, shape=(_SHAPE,)), i: int, v: wp.vec4d):  # noqa: F811
+        """Float64 overload of :func:`shared_put4`."""
+        ...
+
+
 @wp.func
 def softplus_slope(x: Any, use_softplus: int):
     """d softplus(x) / dx = sigmoid(x) (1 above 20, like the forward), or 1 without the softplus."""
@@ -169,267 +214,249 @@ def silu(z: Any):
     return z * sigmoid(z)
 
 
-@wp.func
-def advance(h: Any, a: Any, sdt: Any, sdu: Any, sB: Any, g: int, c: int, r0: int):
-    """The states after the ``PIECE`` steps of rows ``r0 ...`` of a window's shared tiles, from ``h``."""
-    for i in range(PIECE):
-        dtv = sdt[(r0 + i) * CHANNELS + c]
-        duv = sdu[(r0 + i) * CHANNELS + c]
-        bv = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
-        for k in range(STATES):
-            h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
-    return h
+@functools.lru_cache(maxsize=None)
+def tiled_backward(groups: int, history: int) -> wp.Kernel:
+    """The tiled backward for blocks of ``groups`` warps keeping ``history`` steps of states (see the module
+    docstring); launched with ``block_dim = 32 * groups``.  One kernel (and Warp module) per pair, made once."""
+    if groups not in (1, 2, 4, 8) or history not in HISTORY_STEPS:
+        raise ValueError(f"groups must be 1, 2, 4 or 8 and history one of {HISTORY_STEPS}, got {groups}, {history}")
+    threads = int(CHANNELS) * groups
+    GROUPS = wp.constant(groups)
+    ROWS = wp.constant(groups * int(STATES))  # state rows of the block at one step
+    STATE_ROWS = wp.constant(int(WINDOW) * groups * int(STATES))
+    WARP_WINDOW_CHANNELS = wp.constant(groups * int(WINDOW_CHANNELS))
+    HISTORY = wp.constant(history)
+    SEGMENTS = wp.constant(int(WINDOW) // history)
+    HISTORY_STATES = wp.constant(history * threads * int(STATES))
 
-
-@wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": True}, cuda_max_registers=128)
-def tiled_backward(
-    u: wp.array3d(dtype=Any),  # (B, L, D)
-    delta: wp.array3d(dtype=Any),  # (B, L, D) raw step
-    A: wp.array2d(dtype=Any),  # (D, N)
-    Bm: wp.array3d(dtype=Any),  # (B, N, L)
-    Cm: wp.array3d(dtype=Any),  # (B, N, L)
-    D: wp.array(dtype=Any),  # (D,) or empty (0)
-    z: wp.array3d(dtype=Any),  # (B, L, D) or empty
-    has_z: int,
-    y_pre: wp.array3d(dtype=Any),  # (B, L, D) forward output before the gate (when has_z)
-    delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
-    use_softplus: int,
-    dy: wp.array3d(dtype=Any),  # (B, L, D) dL/dy
-    h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
-    q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
-    has_q_end: int,
-    direct: int,  # 1: one state block holds every state: finish du/ddelta/dD/dbias here
-    du: wp.array3d(dtype=Any),  # (B, L, D) out when direct
-    ddelta: wp.array3d(dtype=Any),  # (B, L, D) out when direct
-    dz: wp.array3d(dtype=Any),  # (B, L, D) out when has_z and direct (written by state block 0)
-    dD: wp.array(dtype=Any),  # (D,) accumulated when direct (zeroed by the caller); empty without D
-    dbias: wp.array(dtype=Any),  # (D,) accumulated when direct; empty without delta_bias
-    s_part: wp.array4d(dtype=Any),  # (2 * state_blocks, B, L, D) out when not direct: sums over the block's states
-    dA_part: wp.array3d(dtype=Any),  # (B, N, D) out: sum over t of dA terms
-    dB_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out: sum over the tile's channels
-    dC_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out
-):
-    """Reverse sweep of one block: see the module docstring."""
-    b, dtile, sblock, lane = wp.tid()
-    L = u.shape[1]
-    n_dim = u.shape[2]
-    N = A.shape[1]
-    c, g, d, dc, n0, groups = thread_layout(lane, dtile, sblock, n_dim)
-    zero = u.dtype(0.0)
-    # the two B/C elements this thread stages each window: state row c // 8 of its warp, steps c % 8 and c % 8 + 8
-    kb = c >> 3  # c // 8
-    ib = c & 7
-    nb = n0 + kb
-    nbc = wp.min(nb, N - 1)
-    a = wp.vector(dtype=u.dtype, length=STATES)  # A * log2(e)
-    q = wp.vector(dtype=u.dtype, length=STATES)  # adjoint of h flowing back into the current step
-    dA_acc = wp.vector(dtype=u.dtype, length=STATES)
-    for k in range(STATES):
-        if n0 + k < N:
-            a[k] = A[dc, n0 + k] * u.dtype(LOG2E)
-            if has_q_end != 0 and d < n_dim:
-                q[k] = q_end[b, dc, n0 + k]
-    bias = load_or_zero(delta_bias, dc)
-    skip = load_or_zero(D, dc)
-    # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
-    # the two block_sync()s of a window order every write before its reads, and a window's reads of the
-    # per-warp sums before the next window's writes
-    sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
-    sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
-    sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
-    sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")  # [step, state row]
-    sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
-    red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
-    red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
-    # the states before pieces 0, 1, 2 of the window, [piece, state, thread]: this thread's own slots (no barrier);
-    # in shared memory rather than registers, where they spilled
-    # (used by blocks of at most LEAN_THREADS threads only; allocated for all: one shared size per precision)
-    sH = wp.tile_zeros(shape=(PIECE_STATES,), dtype=u.dtype, storage="shared")
-    threads = threads_per_block()
-    slot = lane & (MAX_WARPS * CHANNELS - 1)
-    # a compile-time constant (the block size is fixed per compiled module): the branches on it fold away
-    lean = threads <= LEAN_THREADS
-    # registers: what the finish of the current window needs
-    cu = wp.vector(dtype=u.dtype, length=WINDOW)
-    craw = wp.vector(dtype=u.dtype, length=WINDOW)
-    cg = wp.vector(dtype=u.dtype, length=WINDOW)  # (not lean only)
-    dD_acc = zero
-    dbias_acc = zero
-    n_win = (L + WINDOW - 1) // WINDOW
-    for wi in range(n_win):
-        w = n_win - 1 - wi
-        t0 = w * WINDOW
-        # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), B, C; the loads are independent
-        # of each other, so one memory latency a window (and the block's other warps, and the SM's other
-        # block, compute meanwhile: a window is ~45 instructions x 64 state-steps a thread)
-        for j in range(WINDOW):
-            i = staged_row(j, g, groups, WINDOW)
-            if i >= 0:
-                raw = bias
-                uv = zero
-                dtv = zero
-                gv = zero
-                if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
-                    raw = load_at(delta, offset3(delta, b, t0 + i, d)) + bias
-                    uv = load_at(u, offset3(u, b, t0 + i, d))
-                    dyv = load_at(dy, offset3(dy, b, t0 + i, d))
-                    dtv = step_size(raw, use_softplus)
-                    gv = dyv
-                    if has_z != 0:
-                        zv = load_at(z, offset3(z, b, t0 + i, d))
-                        gv = dyv * silu(zv)
-                        if sblock == 0 and direct != 0:  # else backward_prepare writes dz
-                            pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
-                            store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
-                shared_put(sdt, i * CHANNELS + c, dtv)
-                shared_put(sdu, i * CHANNELS + c, dtv * uv)
-                shared_put(sg, i * CHANNELS + c, gv)
-                cu[j] = uv
-                craw[j] = raw
-                if not lean:
-                    cg[j] = gv
-        rb0 = zero
-        rb1 = zero
-        rc0 = zero
-        rc1 = zero
-        if nb < N:
-            ob = offset3(Bm, b, nbc, t0 + ib)
-            oc = offset3(Cm, b, nbc, t0 + ib)
-            if t0 + ib < L:
-                rb0 = load_at(Bm, ob)
-                rc0 = load_at(Cm, oc)
-            if t0 + ib + 8 < L:
-                rb1 = load_at(Bm, ob + offset3(Bm, 0, 0, 8))
-                rc1 = load_at(Cm, oc + offset3(Cm, 0, 0, 8))
-        rowb = ib * MAX_ROWS + g * STATES + kb  # [step, state row]: steps ib and ib + 8 of state row kb
-        shared_put(sB, rowb, rb0)
-        shared_put(sB, rowb + 8 * MAX_ROWS, rb1)
-        shared_put(sC, rowb, rc0)
-        shared_put(sC, rowb + 8 * MAX_ROWS, rc1)
-        h0 = wp.vector(dtype=u.dtype, length=STATES)
-        ock = offset4(h_ckpt, b, w, n0, dc)
+    @wp.kernel(name=f"tiled_backward_{groups}w{history}h", module="unique", enable_backward=False,
+               module_options={"fast_math": True}, cuda_max_registers=128)
+    def kernel(
+        u: wp.array3d(dtype=Any),  # (B, L, D)
+        delta: wp.array3d(dtype=Any),  # (B, L, D) raw step
+        A: wp.array2d(dtype=Any),  # (D, N)
+        Bm: wp.array3d(dtype=Any),  # (B, N, L)
+        Cm: wp.array3d(dtype=Any),  # (B, N, L)
+        D: wp.array(dtype=Any),  # (D,) or empty (0)
+        z: wp.array3d(dtype=Any),  # (B, L, D) or empty
+        has_z: int,
+        y_pre: wp.array3d(dtype=Any),  # (B, L, D) forward output before the gate (when has_z)
+        delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
+        use_softplus: int,
+        dy: wp.array3d(dtype=Any),  # (B, L, D) dL/dy
+        h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
+        q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
+        has_q_end: int,
+        direct: int,  # 1: one state block holds every state: finish du/ddelta/dD/dbias here
+        du: wp.array3d(dtype=Any),  # (B, L, D) out when direct
+        ddelta: wp.array3d(dtype=Any),  # (B, L, D) out when direct
+        dz: wp.array3d(dtype=Any),  # (B, L, D) out when has_z and direct (written by state block 0)
+        dD: wp.array(dtype=Any),  # (D,) accumulated when direct (zeroed by the caller); empty without D
+        dbias: wp.array(dtype=Any),  # (D,) accumulated when direct; empty without delta_bias
+        s_part: wp.array4d(dtype=Any),  # (2 * state_blocks, B, L, D) out when not direct: sums over the block's states
+        dA_part: wp.array3d(dtype=Any),  # (B, N, D) out: sum over t of dA terms
+        dB_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out: sum over the tile's channels
+        dC_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out
+    ):
+        b, dtile, sblock, lane = wp.tid()
+        L = u.shape[1]
+        n_dim = u.shape[2]
+        N = A.shape[1]
+        c, g, d, dc, n0, groups_ = thread_layout(lane, dtile, sblock, n_dim)
+        zero = u.dtype(0.0)
+        # the two B/C elements this thread stages each window: state row c // 8 of its warp, steps c % 8 and c % 8 + 8
+        kb = c >> 3
+        ib = c & 7
+        nb = n0 + kb
+        nbc = wp.min(nb, N - 1)
+        # the dB / dC sums this lane stores, once every 4 steps: row (c // 4) % 8 of the butterfly's 8 (4 dB,
+        # then 4 dC rows of the warp's states), step c % 4 of the 4
+        jb = (c >> 2) & 7
+        nB = n0 + jb
+        nC = n0 + jb - 4
+        storeB = jb < 4 and nB < N
+        storeC = jb >= 4 and nC < N
+        oB = offset4(dB_part, dtile, b, wp.min(nB, N - 1), 0)
+        oC = offset4(dC_part, dtile, b, wp.max(wp.min(nC, N - 1), 0), 0)
+        a = wp.vector(dtype=u.dtype, length=STATES)  # A * log2(e)
+        q = wp.vector(dtype=u.dtype, length=STATES)  # adjoint of h flowing back into the current step
+        dA_acc = wp.vector(dtype=u.dtype, length=STATES)
         for k in range(STATES):
             if n0 + k < N:
-                h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
-        block_sync()
-        # the states before each PIECE of the window: the checkpoint, advanced piece by piece
-        # (lean: kept in shared memory instead of registers)
-        if lean:
+                a[k] = A[dc, n0 + k] * u.dtype(LOG2E)
+                if has_q_end != 0 and d < n_dim:
+                    q[k] = q_end[b, dc, n0 + k]
+        bias = load_or_zero(delta_bias, dc)
+        skip = load_or_zero(D, dc)
+        # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
+        # the two block_sync()s of a window order every write before its reads, and a window's reads of the
+        # per-warp sums before the next window's writes
+        sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
+        sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
+        sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
+        sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")  # [step, state row]
+        sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+        red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
+        red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+        # the states before each step of a segment, [step, thread, state]: this thread's own slots (no barrier)
+        hist = wp.tile_zeros(shape=(HISTORY_STATES,), dtype=u.dtype, storage="shared")
+        # registers: what the finish of the current window needs (the rows this warp stages)
+        cu = wp.vector(dtype=u.dtype, length=WINDOW)
+        craw = wp.vector(dtype=u.dtype, length=WINDOW)
+        dD_acc = zero
+        dbias_acc = zero
+        n_win = (L + WINDOW - 1) // WINDOW
+        for wi in range(n_win):
+            w = n_win - 1 - wi
+            t0 = w * WINDOW
+            # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), B, C; the loads are independent
+            # of each other, so one memory latency a window (and the block's other warps, and the SM's other
+            # blocks, compute meanwhile)
+            for j in range(WINDOW):
+                i = staged_row(j, g, GROUPS, WINDOW)
+                if i >= 0:
+                    raw = bias
+                    uv = zero
+                    dtv = zero
+                    gv = zero
+                    if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
+                        raw = load_at(delta, offset3(delta, b, t0 + i, d)) + bias
+                        uv = load_at(u, offset3(u, b, t0 + i, d))
+                        dyv = load_at(dy, offset3(dy, b, t0 + i, d))
+                        dtv = step_size(raw, use_softplus)
+                        gv = dyv
+                        if has_z != 0:
+                            zv = load_at(z, offset3(z, b, t0 + i, d))
+                            gv = dyv * silu(zv)
+                            if sblock == 0 and direct != 0:  # else backward_prepare writes dz
+                                pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
+                                store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
+                    shared_put(sdt, i * CHANNELS + c, dtv)
+                    shared_put(sdu, i * CHANNELS + c, dtv * uv)
+                    shared_put(sg, i * CHANNELS + c, gv)
+                    cu[j] = uv
+                    craw[j] = raw
+            rb0 = zero
+            rb1 = zero
+            rc0 = zero
+            rc1 = zero
+            if nb < N:
+                ob = offset3(Bm, b, nbc, t0 + ib)
+                oc = offset3(Cm, b, nbc, t0 + ib)
+                if t0 + ib < L:
+                    rb0 = load_at(Bm, ob)
+                    rc0 = load_at(Cm, oc)
+                if t0 + ib + 8 < L:
+                    rb1 = load_at(Bm, ob + offset3(Bm, 0, 0, 8))
+                    rc1 = load_at(Cm, oc + offset3(Cm, 0, 0, 8))
+            rowb = ib * ROWS + g * STATES + kb  # [step, state row]: steps ib and ib + 8 of state row kb
+            shared_put(sB, rowb, rb0)
+            shared_put(sB, rowb + 8 * ROWS, rb1)
+            shared_put(sC, rowb, rc0)
+            shared_put(sC, rowb + 8 * ROWS, rc1)
+            h0 = wp.vector(dtype=u.dtype, length=STATES)
+            ock = offset4(h_ckpt, b, w, n0, dc)
             for k in range(STATES):
-                shared_put(sH, k * threads + slot, h0[k])
-        h1 = advance(h0, a, sdt, sdu, sB, g, c, 0)
-        if lean:
-            for k in range(STATES):
-                shared_put(sH, (STATES + k) * threads + slot, h1[k])
-        h2 = advance(h1, a, sdt, sdu, sB, g, c, PIECE)
-        if lean:
-            for k in range(STATES):
-                shared_put(sH, (2 * STATES + k) * threads + slot, h2[k])
-        h3 = advance(h2, a, sdt, sdu, sB, g, c, 2 * PIECE)
-        for pp in range(PIECES):  # unrolled: the pieces from last to first
-            p = PIECES - 1 - pp
-            r0 = p * PIECE
-            h = h3
-            if lean:
-                if p < 3:
-                    h = wp.vector(dtype=u.dtype, length=STATES)
+                if n0 + k < N:
+                    h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
+            block_sync()
+            mine = zero  # this lane's dB / dC sum of the current 4 steps
+            for ss in range(SEGMENTS):  # unrolled: the segments of the window, from last to first
+                r0 = (SEGMENTS - 1 - ss) * HISTORY
+                # advance the checkpoint to the segment's end, keeping the state before each of its steps
+                h = wp.vector(dtype=u.dtype, length=STATES)
+                for k in range(STATES):
+                    h[k] = h0[k]
+                for i in range(WINDOW):  # unrolled; the steps past the segment fold away
+                    if i < r0 + HISTORY:
+                        if i >= r0:
+                            shared_put4(hist, ((i - r0) * threads + lane) * STATES, h)
+                        dtv = sdt[i * CHANNELS + c]
+                        duv = sdu[i * CHANNELS + c]
+                        bv = shared_get4(sB, i * ROWS + g * STATES)
+                        for k in range(STATES):
+                            h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
+                # the reverse steps of the segment; hn = the state after the step (its dC term)
+                hn = h
+                for ii in range(HISTORY):
+                    i = r0 + HISTORY - 1 - ii
+                    hp = shared_get4(hist, ((i - r0) * threads + lane) * STATES)  # the state before step i
+                    dtv = sdt[i * CHANNELS + c]
+                    duv = sdu[i * CHANNELS + c]
+                    gv = sg[i * CHANNELS + c]
+                    bs = shared_get4(sB, i * ROWS + g * STATES)
+                    cs = shared_get4(sC, i * ROWS + g * STATES)
+                    terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
+                    acc1 = zero
+                    acc2 = zero
                     for k in range(STATES):
-                        h[k] = sH[(p * STATES + k) * threads + slot]
-            else:
-                if p == 0:
-                    h = h0
-                elif p == 1:
-                    h = h1
-                elif p == 2:
-                    h = h2
-            # replay the piece, keeping h[t-1] and exp(dt A) of every step in registers
-            hs = wp.vector(dtype=u.dtype, length=REPLAY)
-            es = wp.vector(dtype=u.dtype, length=REPLAY)  # (not lean only)
-            for i in range(PIECE):
-                dtv = sdt[(r0 + i) * CHANNELS + c]
-                duv = sdu[(r0 + i) * CHANNELS + c]
-                bvec = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
-                for k in range(STATES):
-                    e = exp2(dtv * a[k])
-                    hs[i * STATES + k] = h[k]
-                    if not lean:
-                        es[i * STATES + k] = e
-                    h[k] = e * h[k] + duv * bvec[k]
-            for ii in range(PIECE):
-                i = PIECE - 1 - ii
-                dtv = sdt[(r0 + i) * CHANNELS + c]
-                duv = sdu[(r0 + i) * CHANNELS + c]
-                gv = sg[(r0 + i) * CHANNELS + c]
-                terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
-                acc1 = zero
-                acc2 = zero
-                bs = shared_get4(sB, (r0 + i) * MAX_ROWS + g * STATES)
-                cs = shared_get4(sC, (r0 + i) * MAX_ROWS + g * STATES)
-                for k in range(STATES):
-                    bv = bs[k]
-                    hp = hs[i * STATES + k]
-                    e = es[i * STATES + k]
-                    if lean:  # evaluated again rather than kept
                         e = exp2(dtv * a[k])
-                    dh = gv * cs[k] + q[k]
-                    acc1 += dh * bv
-                    qk = e * dh
-                    q[k] = qk
-                    rh = qk * hp
-                    acc2 += a[k] * rh
-                    dA_acc[k] = dA_acc[k] + dtv * rh
-                    terms[k] = dh * duv
-                    terms[k + 4] = gv * (e * hp + duv * bv)
-                shared_put(red1, (g * WINDOW + r0 + i) * CHANNELS + c, acc1)
-                shared_put(red2, (g * WINDOW + r0 + i) * CHANNELS + c, acc2)
-                total = lane_sums(terms)
-                jb = (c >> 2) & 7
-                t = t0 + r0 + i
-                if (c & 3) == 0 and t < L:
-                    if jb < 4:
-                        if n0 + jb < N:
-                            store_at(dB_part, offset4(dB_part, dtile, b, n0 + jb, t), total)
-                    else:
-                        if n0 + jb - 4 < N:
-                            store_at(dC_part, offset4(dC_part, dtile, b, n0 + jb - 4, t), total)
-        block_sync()
-        # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
-        for j in range(WINDOW):
-            i = staged_row(j, g, groups, WINDOW)
-            if i >= 0 and t0 + i < L and d < n_dim:
-                # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
-                # the negative-index wrap Warp emits on every tile read)
-                row = (i & (WINDOW - 1)) * CHANNELS + c
-                s1 = zero
-                s2 = zero
-                for v in range(MAX_WARPS):
-                    if v < groups:
+                        dh = gv * cs[k] + q[k]
+                        acc1 += dh * bs[k]
+                        qk = e * dh
+                        q[k] = qk
+                        rh = qk * hp[k]
+                        acc2 += a[k] * rh
+                        dA_acc[k] = dA_acc[k] + dtv * rh
+                        terms[k] = dh * duv
+                        terms[k + 4] = gv * hn[k]
+                    hn = hp
+                    shared_put(red1, (g * WINDOW + i) * CHANNELS + c, acc1)
+                    shared_put(red2, (g * WINDOW + i) * CHANNELS + c, acc2)
+                    total = lane_sums(terms)
+                    if (c & 3) == (i & 3):
+                        mine = total
+                    if (i & 3) == 0:  # every 4 steps: each lane stores one of the 32 sums (8 rows x 4 steps)
+                        t = t0 + i + (c & 3)
+                        if t < L:
+                            if storeB:
+                                store_at(dB_part, oB + offset4(dB_part, 0, 0, 0, t), mine)
+                            if storeC:
+                                store_at(dC_part, oC + offset4(dC_part, 0, 0, 0, t), mine)
+            block_sync()
+            # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
+            for j in range(WINDOW):
+                i = staged_row(j, g, GROUPS, WINDOW)
+                if i >= 0 and t0 + i < L and d < n_dim:
+                    # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
+                    # the negative-index wrap Warp emits on every tile read)
+                    row = (i & (WINDOW - 1)) * CHANNELS + c
+                    s1 = zero
+                    s2 = zero
+                    for v in range(GROUPS):
                         s1 += red1[v * WINDOW_CHANNELS + row]
                         s2 += red2[v * WINDOW_CHANNELS + row]
-                s2 = s2 * u.dtype(LN2)
-                if direct != 0:
-                    gv = cg[j]
-                    dtv = step_size(craw[j], use_softplus)
-                    if lean:  # (this thread staged the row's dt and g: the values, not copies in registers)
-                        gv = sg[row]
+                    s2 = s2 * u.dtype(LN2)
+                    if direct != 0:
+                        gv = sg[row]  # (this warp staged the row's dt and g)
                         dtv = sdt[row]
-                    store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
-                    ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
-                    store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
-                    dD_acc += gv * cu[j]
-                    dbias_acc += ddv
-                else:
-                    store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
-                    store_at(s_part, offset4(s_part, 2 * sblock + 1, b, t0 + i, d), s2)
-    if d < n_dim:
-        for k in range(STATES):
-            if n0 + k < N:
-                dA_part[b, n0 + k, d] = dA_acc[k]
-        if direct != 0:
-            if D.shape[0] > 0:
-                wp.atomic_add(dD, d, dD_acc)
-            if delta_bias.shape[0] > 0:
-                wp.atomic_add(dbias, d, dbias_acc)
+                        store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
+                        ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
+                        store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
+                        dD_acc += gv * cu[j]
+                        dbias_acc += ddv
+                    else:
+                        store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
+                        store_at(s_part, offset4(s_part, 2 * sblock + 1, b, t0 + i, d), s2)
+        if d < n_dim:
+            for k in range(STATES):
+                if n0 + k < N:
+                    dA_part[b, n0 + k, d] = dA_acc[k]
+            if direct != 0:
+                if D.shape[0] > 0:
+                    wp.atomic_add(dD, d, dD_acc)
+                if delta_bias.shape[0] > 0:
+                    wp.atomic_add(dbias, d, dbias_acc)
+
+    for scalar in (wp.float32, wp.float64):
+        a1, a2, a3, a4 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
+        wp.overload(
+            kernel,
+            {"u": a3, "delta": a3, "A": a2, "Bm": a3, "Cm": a3, "D": a1, "z": a3, "y_pre": a3, "delta_bias": a1, "dy": a3,
+             "h_ckpt": a4, "q_end": a3, "du": a3, "ddelta": a3, "dz": a3, "dD": a1, "dbias": a1, "s_part": a4,
+             "dA_part": a3, "dB_part": a4, "dC_part": a4},
+        )
+    return kernel
 
 
 @wp.kernel
@@ -483,16 +510,11 @@ def sum_batch(
 
 
 def _declare_overloads() -> None:
-    """Both float overloads up front."""
+    """Both float overloads of the summing kernels up front (each :func:`tiled_backward` declares its own)."""
     for scalar in (wp.float32, wp.float64):
-        a1, a2, a3, a4 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
-        wp.overload(
-            tiled_backward,
-            {"u": a3, "delta": a3, "A": a2, "Bm": a3, "Cm": a3, "D": a1, "z": a3, "y_pre": a3, "delta_bias": a1, "dy": a3,
-             "h_ckpt": a4, "q_end": a3, "du": a3, "ddelta": a3, "dz": a3, "dD": a1, "dbias": a1, "s_part": a4,
-             "dA_part": a3, "dB_part": a4, "dC_part": a4},
-        )
-        wp.overload(sum_state_blocks, {"s_part": a4, "u": a3, "delta": a3, "delta_bias": a1, "du": a3, "ddt": a3})
+        a2, a3, a4 = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
+        wp.overload(sum_state_blocks, {"s_part": a4, "u": a3, "delta": a3, "delta_bias": wp.array(dtype=scalar), "du": a3,
+                                       "ddt": a3})
         wp.overload(sum_channel_tiles, {"part": a4, "out": a3})
         wp.overload(sum_batch, {"part": a3, "out": a2})
 

@@ -378,21 +378,37 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
     def elements(kernel, module):
         shapes = re.findall(r"wp\.tile_zeros\(shape=\(([\w, ]+)\)", inspect.getsource(kernel.func))
         assert shapes, "no shared buffers found: the pattern no longer matches the kernel source"
-        # each shape is "(N,)" or "(M, N, ...)" of named constants of the kernel's module or of scan_gpu
-        return sum(math.prod(int(getattr(module, n, getattr(scan_gpu, n, None))) for n in filter(None, (x.strip() for x in shape.split(","))))
-                   for shape in shapes)
+        # each shape is "(N,)" or "(M, N, ...)" of named constants: the kernel's own (a factory's closure), of its
+        # module or of scan_gpu
+        own = inspect.getclosurevars(kernel.func).nonlocals
+
+        def value(name):
+            return int(own[name] if name in own else getattr(module, name, getattr(scan_gpu, name, None)))
+
+        return sum(math.prod(value(n) for n in filter(None, (x.strip() for x in shape.split(",")))) for shape in shapes)
 
     forward = elements(scan_gpu.tiled_forward, scan_gpu)
-    backward = elements(scan_gpu_backward.tiled_backward, scan_gpu_backward)
-    assert (forward, backward) == (scan_gpu.FORWARD_SHARED_ELEMENTS, scan_gpu_backward.BACKWARD_SHARED_ELEMENTS)
-    assert tiled_shared_bytes(4) == (4 * forward, 4 * backward) and tiled_shared_bytes(8) == (8 * forward, 8 * backward)
+    assert forward == scan_gpu.FORWARD_SHARED_ELEMENTS
+    for groups in (1, 2, 4, 8):
+        for history in scan_gpu_backward.HISTORY_STEPS:
+            backward = elements(scan_gpu_backward.tiled_backward(groups, history), scan_gpu_backward)
+            assert backward == scan_gpu_backward.backward_shared_elements(groups, history), (groups, history)
+            assert tiled_shared_bytes(4, groups, history) == (4 * forward, 4 * backward)
+            assert tiled_shared_bytes(8, groups, history) == (8 * forward, 8 * backward)
 
 
 def test_tiled_backward_falls_back_where_its_shared_memory_does_not_fit():
-    from egoflow_warp.kernels.scan import choose_backward_impl, tiled_fits, tiled_shared_bytes
+    from egoflow_warp.kernels.scan import backward_history, choose_backward_impl, tiled_fits, tiled_shared_bytes
 
-    assert tiled_shared_bytes(4) == (17408, 55296) and tiled_shared_bytes(8) == (34816, 110592)
+    # 8 warps: 106 / 74 / 58 KB in float32 for 16 / 8 / 4 steps of history, twice that in float64; the default
+    # is the least any backward needs (8 warps, 4 steps)
+    assert [tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)] == [108544, 75776, 59392]
+    assert tiled_shared_bytes(4) == (17408, 59392) and tiled_shared_bytes(8) == (34816, 118784)
     # opt-in shared memory per block: H100 227 KB, A100 163 KB, sm_86/89 99 KB, sm_75 64 KB
+    assert [backward_history(232448, 4, 8), backward_history(232448, 8, 8), backward_history(232448, 8, 4)] == [16, 16, 16]
+    assert [backward_history(166912, 4, 8), backward_history(166912, 8, 8)] == [16, 8]
+    assert [backward_history(101376, 4, 8), backward_history(101376, 4, 4), backward_history(101376, 8, 8)] == [8, 16, None]
+    assert [backward_history(65536, 4, 8), backward_history(65536, 4, 2)] == [4, 16]
     assert tiled_fits(232448, 8) == (True, True) and tiled_fits(166912, 8) == (True, True)
     assert tiled_fits(101376, 4) == (True, True) and tiled_fits(101376, 8) == (True, False)
     assert tiled_fits(65536, 4) == (True, True) and tiled_fits(65536, 8) == (True, False)
@@ -460,6 +476,56 @@ def test_raw_backward_with_and_without_saved_checkpoints(forward_impl, backward_
         for name, g, r in zip(names, grads, ref):
             g = g.transpose(1, 2) if name in ("u", "delta", "z") else g
             assert_close(g, r, rtol=1e-10, atol=1e-12, what=f"{forward_impl}/{backward_impl} d{name}")
+
+
+@pytest.mark.parametrize("history", [16, 8, 4])
+@pytest.mark.parametrize("dim,n_state", [(33, 9), (5, 40)], ids=["direct", "two_state_blocks"])
+def test_tiled_backward_histories_match_reference_float64(history, dim, n_state):
+    # every history length of the tiled backward (16: one pass a window; 8, 4: segments advanced again from the
+    # checkpoint) on a part-empty channel tile and a part-filled last window, against the reference's gradients
+    from egoflow_warp.kernels import selective_scan_backward, selective_scan_forward
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    tensors, kwargs, _ = make_inputs(2, dim, n_state, 37, opts=OPTION_SETS["all"], seed=history + n_state)
+    seq = {k: kwargs[k].transpose(1, 2).contiguous() if k == "z" else kwargs[k] for k in kwargs}
+    u, delta = (tensors[k].transpose(1, 2).contiguous() for k in ("u", "delta"))
+    A, B, C = (tensors[k] for k in ("A", "B", "C"))
+    y = torch.empty_like(u)
+    opt = {k: to_warp(v) for k, v in seq.items()}
+    selective_scan_forward(*(to_warp(t) for t in (u, delta, A, B, C)), to_warp(y), **opt, delta_softplus=True, impl="sequential")
+    dy = torch.randn(u.shape, generator=torch.Generator().manual_seed(history), dtype=torch.float64)
+    dlast = torch.randn((2, dim, n_state), generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    grads = [torch.empty_like(t) for t in (u, delta, A, B, C, seq["D"], seq["z"], seq["delta_bias"])]
+    selective_scan_backward(
+        to_warp(dy), to_warp(u), to_warp(delta), None, to_warp(A), to_warp(B), to_warp(C),
+        *(to_warp(g) for g in grads[:5]), D=opt["D"], dD=to_warp(grads[5]), z=opt["z"], dz=to_warp(grads[6]),
+        delta_bias=opt["delta_bias"], ddelta_bias=to_warp(grads[7]), delta_softplus=True, dlast_state=to_warp(dlast),
+        impl="tiled", tiled_history=history,
+    )
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in {**tensors, **kwargs}.items()}
+    y_ref, last_ref = selective_scan_ref(*(leaves[k] for k in ("u", "delta", "A", "B", "C")), **{k: leaves[k] for k in kwargs},
+                                         delta_softplus=True, return_last_state=True)
+    names = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+    ref = torch.autograd.grad((y_ref * dy.transpose(1, 2)).sum() + (last_ref * dlast).sum(), [leaves[k] for k in names])
+    for name, g, r in zip(names, grads, ref):
+        g = g.transpose(1, 2) if name in ("u", "delta", "z") else g
+        assert_close(g, r, rtol=1e-10, atol=1e-12, what=f"history {history} d{name}")
+
+
+def test_tiled_history_is_checked():
+    from egoflow_warp.kernels import selective_scan_backward
+    from egoflow_warp.kernels.scan import backward_history, tiled_shared_bytes
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    t = {k: to_warp(v) for k, v in _good().items()}
+    with pytest.raises(ValueError, match="^tiled_history must be one of"):
+        selective_scan_backward(t["u"], t["u"], t["delta"], None, t["A"], t["B"], t["C"], t["u"], t["delta"], t["A"],
+                                t["B"], t["C"], impl="tiled", tiled_history=5)
+    # the longest history whose block fits; None where not even the shortest does
+    need = {h: tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)}
+    assert need[16] > need[8] > need[4]
+    assert [backward_history(need[h], 4, 8) for h in (16, 8, 4)] == [16, 8, 4]
+    assert backward_history(need[4] - 1, 4, 8) is None and backward_history(need[16] - 1, 4, 8) == 8
 
 
 def test_raw_entry_points_reject_wrong_checkpoint_shape():
