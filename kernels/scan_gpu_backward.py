@@ -12,18 +12,21 @@ issued together (one memory latency a window, hidden by the block's other warps 
 block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Shared
 memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` adds a block barrier
 after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
-a window are all it needs.  Each
-thread starts from the forward's checkpoint ``h_ckpt``, advances it through the window keeping the
-state before each :data:`PIECE` of 4 steps, then takes the pieces from last to first: it replays
-the piece keeping every ``h[t-1]`` and ``exp(dt A)`` in registers and runs its reverse steps, the
-adjoint ``q`` of its states carried in registers across the whole sequence (so ``exp`` is
-evaluated 1.75 times per state-step).  Blocks of at most :data:`LEAN_THREADS` = 128 threads (N <=
-16, where each warp also keeps more staged rows for the finish) run *lean*: the piece-start states
-in per-thread shared slots, ``exp(dt A)`` evaluated again in the reverse steps (2.75 times a
-state-step) and the finish's ``dt``/``g`` read back from shared memory, which cuts the 128-register
-cap's spills from 444/672 to 252/356 bytes a thread (sm_90, float32) and ran 14-15% faster on an
-H100 at N = 16; at 256 threads the same changes cut the spills less than they added instructions
-(2% slower), so those blocks keep everything in registers.  Lanes past the last channel stage
+a window are all it needs.
+
+Each thread keeps a *history* of its states in shared memory, its own slots ``[step, thread, state]``
+(128-bit stores and loads, no barrier): it advances the forward's checkpoint ``h_ckpt`` through the
+window storing the state before every step, then runs the window's reverse steps from last to first,
+reading each ``h[t-1]`` back; the adjoint ``q`` of its states is carried in registers across the whole
+sequence, ``exp(dt A)`` is evaluated again in the reverse step (twice a state-step in all), and the
+state after a step (the ``dC`` term) is the previous reverse step's ``h[t-1]``.  The history holds
+:data:`HISTORY_STEPS` 16, 8 or 4 steps, the most whose block fits the device (16 on an H100: 106 KB a
+block of 8 warps in float32, two blocks an SM); with 8 or 4 the window runs as 2 or 4 segments, each
+advanced again from the checkpoint.  This replaced (measured on an H100, see the README) a replay of
+4-step pieces from per-piece states kept in registers, which cost 44.6 instructions a state-step
+against 35 now (sm_90, 256 threads, the whole window loop) and spilled at the 128-register cap.
+Kernels are made per block size and history by :func:`tiled_backward` (the shared buffers are sized by
+both).  Lanes past the last channel stage
 zeros, so they add nothing to the sums over channels.  The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
@@ -33,7 +36,8 @@ zeros, so they add nothing to the sums over channels.  The sums:
   :data:`~.scan_backward.lane_backward_finish` (skip term, softplus);
 * over the channels (``dB``, ``dC``): at every step the 8 values of a thread (4 ``dB`` and 4 ``dC``
   terms) are summed over the 32 lanes of its warp by :func:`lane_sums` (a transposing butterfly of
-  warp shuffles: 9 shuffles for 8 sums), and one partial sum per 32-channel tile is stored;
+  warp shuffles: 9 shuffles for 8 sums); every 4 steps each lane stores one of the 32 sums (8 rows x 4
+  steps), one partial sum per 32-channel tile;
   :data:`sum_channel_tiles` adds the tiles up (deterministic, no atomics);
 * over batch and time (``dA``): in registers over time, one partial per batch element, summed by
   :data:`sum_batch`.  ``dD`` and ``ddelta_bias``: per-thread sums over its rows, one atomic add each.
