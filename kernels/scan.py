@@ -468,8 +468,9 @@ def selective_scan_backward(
     with _cpu_blocks(device):
         _launch_tiled(
             tiled_backward(plan.groups, history), dim=plan.grid(batch), block_dim=plan.block_dim,
-            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus,
-                    dy, h_ckpt, q_end, has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
+            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, dy,
+                    time_contiguous(u), time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), h_ckpt, q_end,
+                    has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
                     dC_part],
             device=device,
         )

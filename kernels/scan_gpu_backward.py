@@ -218,6 +218,20 @@ def silu(z: Any):
     return z * sigmoid(z)
 
 
+@wp.func
+def window_element(j: int, lane: int, g: int, c: int, groups: int, time_contiguous: int):
+    """Slot ``j`` of thread ``lane`` in the staging of a window's ``WINDOW x CHANNELS`` elements of one sequence:
+    ``(row, channel)``, row -1 if none (:func:`~.scan_gpu.staged_element` for a window of 16 steps): with channels
+    contiguous in memory the lanes of warp ``g`` take the 32 channels of rows ``g, g + groups, ...`` (the rows it
+    finishes), with time contiguous 16 consecutive lanes take the 16 steps of one channel."""
+    if time_contiguous == 0:
+        return staged_row(j, g, groups, WINDOW), c
+    e = lane + j * groups * CHANNELS
+    if j * groups * CHANNELS < WINDOW * CHANNELS and e < WINDOW * CHANNELS:
+        return e & (WINDOW - 1), e >> 4  # e // WINDOW
+    return -1, 0
+
+
 @functools.lru_cache(maxsize=None)
 def tiled_backward(groups: int, history: int) -> wp.Kernel:
     """The tiled backward for blocks of ``groups`` warps keeping ``history`` steps of states (see the module
@@ -225,6 +239,8 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
     if groups not in (1, 2, 4, 8) or history not in HISTORY_STEPS:
         raise ValueError(f"groups must be 1, 2, 4 or 8 and history one of {HISTORY_STEPS}, got {groups}, {history}")
     threads = int(CHANNELS) * groups
+    # the history's first WINDOW_CHANNELS slots stage z (see the kernel)
+    assert history * threads * int(STATES) >= int(WINDOW_CHANNELS)
     GROUPS = wp.constant(groups)
     ROWS = wp.constant(groups * int(STATES))  # state rows of the block at one step
     STATE_ROWS = wp.constant(int(WINDOW) * groups * int(STATES))
@@ -248,6 +264,10 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
         use_softplus: int,
         dy: wp.array3d(dtype=Any),  # (B, L, D) dL/dy
+        u_tc: int,  # 1: u's time axis is contiguous in memory (a (B, D, L) tensor): staged along time
+        delta_tc: int,
+        z_tc: int,
+        dy_tc: int,
         h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
         q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
         has_q_end: int,
@@ -307,39 +327,63 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         # registers: what the finish of the current window needs (the rows this warp stages)
         cu = wp.vector(dtype=u.dtype, length=WINDOW)
         craw = wp.vector(dtype=u.dtype, length=WINDOW)
+        cg = wp.vector(dtype=u.dtype, length=WINDOW)
+        d0 = dtile * CHANNELS
+        any_time_contiguous = u_tc + delta_tc + z_tc + dy_tc
         dD_acc = zero
         dbias_acc = zero
         n_win = (L + WINDOW - 1) // WINDOW
         for wi in range(n_win):
             w = n_win - 1 - wi
             t0 = w * WINDOW
-            # stage window w: dt (0 past L), dt * u, g = dy * silu(z) (and dz), B, C; the loads are independent
-            # of each other, so one memory latency a window (and the block's other warps, and the SM's other
-            # blocks, compute meanwhile)
+            # stage window w, first its raw [step, channel] elements: each sequence read along its contiguous axis
+            # (window_element), at clamped indices (the compute below zeroes what lies past L or the last channel),
+            # so that every load of the window is issued at once (one memory latency a window, hidden by the
+            # block's other warps and the SM's other blocks), into shared memory: delta -> sdt, u -> sdu, dy -> sg
+            # and z -> the history's first slots (free until the window's states are stored)
+            for j in range(WINDOW):
+                i, ch = window_element(j, lane, g, c, GROUPS, delta_tc)
+                if i >= 0:
+                    shared_put(sdt, i * CHANNELS + ch, load_at(delta, offset3(delta, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
+                i, ch = window_element(j, lane, g, c, GROUPS, u_tc)
+                if i >= 0:
+                    shared_put(sdu, i * CHANNELS + ch, load_at(u, offset3(u, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
+                i, ch = window_element(j, lane, g, c, GROUPS, dy_tc)
+                if i >= 0:
+                    shared_put(sg, i * CHANNELS + ch, load_at(dy, offset3(dy, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
+                if has_z != 0:
+                    i, ch = window_element(j, lane, g, c, GROUPS, z_tc)
+                    if i >= 0:
+                        shared_put(hist, i * CHANNELS + ch, load_at(z, offset3(z, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
+            if any_time_contiguous != 0:  # (else each thread computes on the elements it staged)
+                block_sync()
+            # then the rows this warp stages (and finishes), one channel a lane, in place: dt (0 past L), dt * u,
+            # g = dy * silu(z) (and dz)
             for j in range(WINDOW):
                 i = staged_row(j, g, GROUPS, WINDOW)
                 if i >= 0:
-                    raw = bias
-                    uv = zero
+                    row = (i & (WINDOW - 1)) * CHANNELS + c
+                    raw = sdt[row] + bias
+                    uv = sdu[row]
+                    dyv = sg[row]
                     dtv = zero
                     gv = zero
                     if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
-                        raw = load_at(delta, offset3(delta, b, t0 + i, d)) + bias
-                        uv = load_at(u, offset3(u, b, t0 + i, d))
-                        dyv = load_at(dy, offset3(dy, b, t0 + i, d))
                         dtv = step_size(raw, use_softplus)
                         gv = dyv
                         if has_z != 0:
-                            zv = load_at(z, offset3(z, b, t0 + i, d))
+                            zv = hist[row]
                             gv = dyv * silu(zv)
                             if sblock == 0 and direct != 0:  # else backward_prepare writes dz
                                 pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
                                 store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
-                    shared_put(sdt, i * CHANNELS + c, dtv)
-                    shared_put(sdu, i * CHANNELS + c, dtv * uv)
-                    shared_put(sg, i * CHANNELS + c, gv)
+                    shared_put(sdt, row, dtv)
+                    shared_put(sdu, row, dtv * uv)
+                    shared_put(sg, row, gv)
+                    # (in registers for the finish: the next window's staging may overwrite these rows before it)
                     cu[j] = uv
                     craw[j] = raw
+                    cg[j] = gv
             rb0 = zero
             rb1 = zero
             rc0 = zero
@@ -432,8 +476,8 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                         s2 += red2[v * WINDOW_CHANNELS + row]
                     s2 = s2 * u.dtype(LN2)
                     if direct != 0:
-                        gv = sg[row]  # (this warp staged the row's dt and g)
-                        dtv = sdt[row]
+                        gv = cg[j]
+                        dtv = step_size(craw[j], use_softplus)
                         store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
                         ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
                         store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)

@@ -173,10 +173,10 @@ def _opt_view(t: torch.Tensor | None) -> wp.array | None:
 class _SelectiveScanFunction(torch.autograd.Function):
     """Forward and backward are Warp kernels; tensors cross zero-copy on torch's current stream.
 
-    The kernels index ``(batch, L, dim)`` sequences; (batch, dim, L) inputs are passed as transposed
-    views without a copy when their channel or time axis is contiguous (both kinds are read in whole
-    sectors by the tiled forward; other layouts are copied once; the tiled backward gets time-major
-    copies), and outputs are returned as (batch, dim, L) views of time-major memory.
+    The kernels index ``(batch, L, dim)`` sequences; (batch, dim, L) inputs (and the incoming gradient)
+    are passed as transposed views without a copy when their channel or time axis is contiguous (the
+    tiled kernels read both kinds in whole sectors; other layouts are copied once), and outputs are
+    returned as (batch, dim, L) views of time-major memory.
     """
 
     @staticmethod
@@ -218,11 +218,7 @@ class _SelectiveScanFunction(torch.autograd.Function):
         from .scan import selective_scan_backward
 
         u, delta, dt, A, B, C, D, z, y_pre, delta_bias, h_ckpt = ctx.saved_tensors  # (B, L, D) views
-        dy = _sequence_view(dy)
-        if ctx.backward_impl == "tiled":
-            # the tiled backward reads each step's channels as one line per warp: time-major copies of
-            # (batch, dim, L) memory (a no-op for time-major tensors); the tiled forward reads either in place
-            u, delta, z, dy = (None if t is None else t.contiguous() for t in (u, delta, z, dy))
+        dy = _sequence_view(dy)  # (both tiled kernels read time- or channel-contiguous sequences in place)
         du, ddelta = u.new_empty(u.shape), u.new_empty(u.shape)  # time-major, like every output
         dA = torch.empty_like(A)
         dB, dC = torch.empty_like(B), torch.empty_like(C)
