@@ -35,6 +35,7 @@ from .scan_forward import STATE_GROUP, WINDOW, delta_prepare, scan_finish, scan_
 from .scan_gpu import CHANNELS, FORWARD_SHARED_ELEMENTS, MAX_WARPS, STATES, tiled_forward
 from .scan_gpu_backward import (
     HISTORY_STEPS,
+    HISTORY_STEPS_FOR_GROUPS,
     backward_shared_elements,
     sum_batch,
     sum_channel_tiles,
@@ -121,9 +122,10 @@ def tiled_shared_bytes(itemsize: int, groups: int = MAX_GROUPS, history: int = H
 
 
 def backward_history(max_shared_bytes: int, itemsize: int, groups: int) -> int | None:
-    """The most steps of states (one of :data:`~.scan_gpu_backward.HISTORY_STEPS`) that a tiled backward block of
-    ``groups`` warps keeps within ``max_shared_bytes`` of shared memory, or ``None`` when none fits."""
-    for history in HISTORY_STEPS:
+    """The most steps of states (one of :data:`~.scan_gpu_backward.HISTORY_STEPS_FOR_GROUPS` ``[groups]``) that a
+    tiled backward block of ``groups`` warps keeps within ``max_shared_bytes`` of shared memory, or ``None`` when
+    none fits."""
+    for history in HISTORY_STEPS_FOR_GROUPS[groups]:
         if tiled_shared_bytes(itemsize, groups, history)[1] <= max_shared_bytes:
             return history
     return None
@@ -169,6 +171,9 @@ def _tiled_history(history: int | None, device, itemsize: int, groups: int) -> i
     limit = None if dev.is_cpu else dev.max_shared_memory_per_block
     if history is None:
         return HISTORY_STEPS[0] if limit is None else backward_history(limit, itemsize, groups)
+    if history not in HISTORY_STEPS_FOR_GROUPS[groups]:
+        raise ValueError(f"tiled_history={history}: blocks of {groups} warps (N = {4 * groups}) keep one of "
+                         f"{HISTORY_STEPS_FOR_GROUPS[groups]} steps")
     if limit is not None and tiled_shared_bytes(itemsize, groups, history)[1] > limit:
         raise ValueError(f"tiled_history={history}: the tiled backward's blocks of {groups} warps would need "
                          f"{tiled_shared_bytes(itemsize, groups, history)[1]} bytes of shared memory, {dev.alias} "
@@ -468,8 +473,7 @@ def selective_scan_backward(
     with _cpu_blocks(device):
         _launch_tiled(
             tiled_backward(plan.groups, history), dim=plan.grid(batch), block_dim=plan.block_dim,
-            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, dy,
-                    time_contiguous(u), time_contiguous(delta), time_contiguous(z_arr), time_contiguous(dy), h_ckpt, q_end,
+            inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, dy, time_contiguous(u), h_ckpt, q_end,
                     has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
                     dC_part],
             device=device,

@@ -74,8 +74,8 @@ from .scan_gpu import (
     thread_layout,
 )
 
-__all__ = ["HISTORY_STEPS", "LN2", "backward_shared_elements", "lane_sums", "sum_batch", "sum_channel_tiles",
-           "sum_state_blocks", "tiled_backward"]
+__all__ = ["HISTORY_STEPS", "HISTORY_STEPS_FOR_GROUPS", "LN2", "backward_shared_elements", "history_fits_staging",
+           "lane_sums", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -142,6 +142,16 @@ WINDOW_CHANNELS = wp.constant(int(WINDOW) * int(CHANNELS))
 assert int(STATES) * int(WINDOW) == 64
 #: ``ln 2``: ``sum_n A[n] x = ln2 * sum_n (A[n] log2 e) x``
 LN2 = 0.6931471805599453
+
+
+def history_fits_staging(groups: int, history: int) -> bool:
+    """Whether the history of a block (``history x 32 groups x 4`` elements) can hold a window's raw staging of
+    ``delta``, ``u``, ``dy`` and ``z`` (4 x 512 elements), which it does between the windows' states."""
+    return history * int(CHANNELS) * groups * int(STATES) >= 4 * int(WINDOW_CHANNELS)
+
+
+#: the histories allowed for blocks of 1, 2, 4 and 8 warps, longest first
+HISTORY_STEPS_FOR_GROUPS = {gr: tuple(h for h in HISTORY_STEPS if history_fits_staging(gr, h)) for gr in (1, 2, 4, 8)}
 
 
 def backward_shared_elements(groups: int, history: int) -> int:
@@ -219,17 +229,26 @@ def silu(z: Any):
 
 
 @wp.func
-def window_element(j: int, lane: int, g: int, c: int, groups: int, time_contiguous: int):
-    """Slot ``j`` of thread ``lane`` in the staging of a window's ``WINDOW x CHANNELS`` elements of one sequence:
-    ``(row, channel)``, row -1 if none (:func:`~.scan_gpu.staged_element` for a window of 16 steps): with channels
-    contiguous in memory the lanes of warp ``g`` take the 32 channels of rows ``g, g + groups, ...`` (the rows it
-    finishes), with time contiguous 16 consecutive lanes take the 16 steps of one channel."""
+def raw_slot(i: int, ch: int):
+    """Where element ``(step i, channel ch)`` of a window's raw staging lies in its ``[step, channel]`` buffer,
+    the channel XOR-swizzled by ``2 i``: a warp storing along time (16 steps of 2 channels, an even and an odd)
+    or along the channels (one step) hits 32 different banks (unswizzled, the 16 steps of a channel share one:
+    a 16-way conflict)."""
+    return i * CHANNELS + (ch ^ (i << 1))
+
+
+@wp.func
+def staging_slots(lane: int, g: int, c: int, groups: int, time_contiguous: int):
+    """Which of a window's ``WINDOW x CHANNELS`` elements of one sequence thread ``lane`` stages:
+    ``(i, ch, di, dch)``, slot ``j`` being step ``i + j di`` of channel ``ch + j dch`` (``WINDOW / groups`` slots).
+
+    Both layouts read whole sectors: with channels contiguous in memory the lanes of warp ``g`` take the 32
+    channels of steps ``g, g + groups, ...`` (the rows it finishes); with time contiguous (a ``(batch, dim, L)``
+    tensor seen as ``(batch, L, dim)``) 16 consecutive lanes take the 16 steps of one channel, a warp two channels.
+    """
     if time_contiguous == 0:
-        return staged_row(j, g, groups, WINDOW), c
-    e = lane + j * groups * CHANNELS
-    if j * groups * CHANNELS < WINDOW * CHANNELS and e < WINDOW * CHANNELS:
-        return e & (WINDOW - 1), e >> 4  # e // WINDOW
-    return -1, 0
+        return g, c, groups, 0
+    return lane & (WINDOW - 1), lane >> 4, 0, 2 * groups  # (lane >> 4: lane // WINDOW)
 
 
 @functools.lru_cache(maxsize=None)
@@ -239,8 +258,9 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
     if groups not in (1, 2, 4, 8) or history not in HISTORY_STEPS:
         raise ValueError(f"groups must be 1, 2, 4 or 8 and history one of {HISTORY_STEPS}, got {groups}, {history}")
     threads = int(CHANNELS) * groups
-    # the history's first WINDOW_CHANNELS slots stage z (see the kernel)
-    assert history * threads * int(STATES) >= int(WINDOW_CHANNELS)
+    if not history_fits_staging(groups, history):
+        raise ValueError(f"a history of {history} steps in blocks of {groups} warps cannot hold a window's staging "
+                         f"({HISTORY_STEPS_FOR_GROUPS[groups]} are allowed)")
     GROUPS = wp.constant(groups)
     ROWS = wp.constant(groups * int(STATES))  # state rows of the block at one step
     STATE_ROWS = wp.constant(int(WINDOW) * groups * int(STATES))
@@ -264,10 +284,7 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         delta_bias: wp.array(dtype=Any),  # (D,) or empty (0)
         use_softplus: int,
         dy: wp.array3d(dtype=Any),  # (B, L, D) dL/dy
-        u_tc: int,  # 1: u's time axis is contiguous in memory (a (B, D, L) tensor): staged along time
-        delta_tc: int,
-        z_tc: int,
-        dy_tc: int,
+        seq_tc: int,  # 1: the sequences' time axis is contiguous in memory ((B, D, L) tensors): staged along time
         h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
         q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
         has_q_end: int,
@@ -327,63 +344,88 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         # registers: what the finish of the current window needs (the rows this warp stages)
         cu = wp.vector(dtype=u.dtype, length=WINDOW)
         craw = wp.vector(dtype=u.dtype, length=WINDOW)
-        cg = wp.vector(dtype=u.dtype, length=WINDOW)
         d0 = dtile * CHANNELS
-        any_time_contiguous = u_tc + delta_tc + z_tc + dy_tc
+        # the window elements this thread stages (staging_slots): slot j is step i0 + j * ji of channel ch0 + j * jc
+        i0, ch0, ji, jc = staging_slots(lane, g, c, GROUPS, seq_tc)
+        js_d = offset3(delta, 0, ji, jc)  # byte offsets from slot to slot (uniform)
+        js_u = offset3(u, 0, ji, jc)
+        js_y = offset3(dy, 0, ji, jc)
+        js_z = offset3(z, 0, ji, jc)
+        # the first slot's byte offsets in the last window, and their step back per window (uniform)
+        t_last = ((L - 1) >> 4) * WINDOW  # (L - 1) // WINDOW * WINDOW
+        o_d = offset3(delta, b, t_last + i0, d0 + ch0)
+        o_u = offset3(u, b, t_last + i0, d0 + ch0)
+        o_y = offset3(dy, b, t_last + i0, d0 + ch0)
+        o_z = offset3(z, b, t_last + i0, d0 + ch0)
+        w_d = offset3(delta, 0, WINDOW, 0)
+        w_u = offset3(u, 0, WINDOW, 0)
+        w_y = offset3(dy, 0, WINDOW, 0)
+        w_z = offset3(z, 0, WINDOW, 0)
         dD_acc = zero
         dbias_acc = zero
         n_win = (L + WINDOW - 1) // WINDOW
         for wi in range(n_win):
             w = n_win - 1 - wi
             t0 = w * WINDOW
-            # stage window w, first its raw [step, channel] elements: each sequence read along its contiguous axis
-            # (window_element), at clamped indices (the compute below zeroes what lies past L or the last channel),
-            # so that every load of the window is issued at once (one memory latency a window, hidden by the
-            # block's other warps and the SM's other blocks), into shared memory: delta -> sdt, u -> sdu, dy -> sg
-            # and z -> the history's first slots (free until the window's states are stored)
-            for j in range(WINDOW):
-                i, ch = window_element(j, lane, g, c, GROUPS, delta_tc)
-                if i >= 0:
-                    shared_put(sdt, i * CHANNELS + ch, load_at(delta, offset3(delta, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
-                i, ch = window_element(j, lane, g, c, GROUPS, u_tc)
-                if i >= 0:
-                    shared_put(sdu, i * CHANNELS + ch, load_at(u, offset3(u, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
-                i, ch = window_element(j, lane, g, c, GROUPS, dy_tc)
-                if i >= 0:
-                    shared_put(sg, i * CHANNELS + ch, load_at(dy, offset3(dy, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
+            # stage window w, first its raw [step, channel] elements, each sequence read along its contiguous axis
+            # (staging_slots): every load of the window is independent of the others and predicated, not branched
+            # around, so all are issued at once (one memory latency a window, hidden by the block's other warps and
+            # the SM's other blocks); into the history's first slots (free until the window's states are stored),
+            # swizzled (raw_slot) so that neither layout's stores conflict in a bank
+            for j in range(WINDOW // GROUPS):
+                i = i0 + j * ji
+                ch = ch0 + j * jc
+                slot = raw_slot(i, ch)
+                valid = t0 + i < L and d0 + ch < n_dim
+                x = zero
+                if valid:
+                    x = load_at(delta, o_d + wp.int64(j) * js_d)
+                shared_put(hist, slot, x)
+                x = zero
+                if valid:
+                    x = load_at(u, o_u + wp.int64(j) * js_u)
+                shared_put(hist, WINDOW_CHANNELS + slot, x)
+                x = zero
+                if valid:
+                    x = load_at(dy, o_y + wp.int64(j) * js_y)
+                shared_put(hist, 2 * WINDOW_CHANNELS + slot, x)
                 if has_z != 0:
-                    i, ch = window_element(j, lane, g, c, GROUPS, z_tc)
-                    if i >= 0:
-                        shared_put(hist, i * CHANNELS + ch, load_at(z, offset3(z, b, wp.min(t0 + i, L - 1), wp.min(d0 + ch, n_dim - 1))))
-            if any_time_contiguous != 0:  # (else each thread computes on the elements it staged)
+                    x = zero
+                    if valid:
+                        x = load_at(z, o_z + wp.int64(j) * js_z)
+                    shared_put(hist, 3 * WINDOW_CHANNELS + slot, x)
+            o_d = o_d - w_d  # the next window's (one window back along time)
+            o_u = o_u - w_u
+            o_y = o_y - w_y
+            o_z = o_z - w_z
+            if seq_tc != 0:  # (else each thread computes on the elements it staged)
                 block_sync()
-            # then the rows this warp stages (and finishes), one channel a lane, in place: dt (0 past L), dt * u,
+            # then the rows this warp stages (and finishes), one channel a lane: dt (0 past L), dt * u,
             # g = dy * silu(z) (and dz)
             for j in range(WINDOW):
                 i = staged_row(j, g, GROUPS, WINDOW)
                 if i >= 0:
-                    row = (i & (WINDOW - 1)) * CHANNELS + c
-                    raw = sdt[row] + bias
-                    uv = sdu[row]
-                    dyv = sg[row]
+                    slot = raw_slot(i, c)
+                    raw = hist[slot] + bias
+                    uv = hist[WINDOW_CHANNELS + slot]
+                    dyv = hist[2 * WINDOW_CHANNELS + slot]
                     dtv = zero
                     gv = zero
                     if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
                         dtv = step_size(raw, use_softplus)
                         gv = dyv
                         if has_z != 0:
-                            zv = hist[row]
+                            zv = hist[3 * WINDOW_CHANNELS + slot]
                             gv = dyv * silu(zv)
                             if sblock == 0 and direct != 0:  # else backward_prepare writes dz
                                 pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
                                 store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
+                    row = (i & (WINDOW - 1)) * CHANNELS + c
                     shared_put(sdt, row, dtv)
                     shared_put(sdu, row, dtv * uv)
                     shared_put(sg, row, gv)
-                    # (in registers for the finish: the next window's staging may overwrite these rows before it)
                     cu[j] = uv
                     craw[j] = raw
-                    cg[j] = gv
             rb0 = zero
             rb1 = zero
             rc0 = zero
@@ -476,8 +518,10 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                         s2 += red2[v * WINDOW_CHANNELS + row]
                     s2 = s2 * u.dtype(LN2)
                     if direct != 0:
-                        gv = cg[j]
-                        dtv = step_size(craw[j], use_softplus)
+                        # (this warp computed the row's dt and g; no thread rewrites them before the next window's
+                        # second barrier, or, staged along time, its first)
+                        gv = sg[row]
+                        dtv = sdt[row]
                         store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
                         ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
                         store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)

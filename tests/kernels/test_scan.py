@@ -390,7 +390,7 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
     forward = elements(scan_gpu.tiled_forward, scan_gpu)
     assert forward == scan_gpu.FORWARD_SHARED_ELEMENTS
     for groups in (1, 2, 4, 8):
-        for history in scan_gpu_backward.HISTORY_STEPS:
+        for history in scan_gpu_backward.HISTORY_STEPS_FOR_GROUPS[groups]:
             backward = elements(scan_gpu_backward.tiled_backward(groups, history), scan_gpu_backward)
             assert backward == scan_gpu_backward.backward_shared_elements(groups, history), (groups, history)
             assert tiled_shared_bytes(4, groups, history) == (4 * forward, 4 * backward)
@@ -521,6 +521,12 @@ def test_tiled_history_is_checked():
     with pytest.raises(ValueError, match="^tiled_history must be one of"):
         selective_scan_backward(t["u"], t["u"], t["delta"], None, t["A"], t["B"], t["C"], t["u"], t["delta"], t["A"],
                                 t["B"], t["C"], impl="tiled", tiled_history=5)
+    # a history holds a window's raw staging too: small blocks keep the longer ones only
+    from egoflow_warp.kernels.scan_gpu_backward import HISTORY_STEPS_FOR_GROUPS, tiled_backward
+
+    assert HISTORY_STEPS_FOR_GROUPS == {1: (16,), 2: (16, 8), 4: (16, 8, 4), 8: (16, 8, 4)}
+    with pytest.raises(ValueError, match="cannot hold a window's staging"):
+        tiled_backward(1, 8)
     # the longest history whose block fits; None where not even the shortest does
     need = {h: tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)}
     assert need[16] > need[8] > need[4]
