@@ -5,14 +5,18 @@ Same adjoint as :mod:`.scan_backward` (the formulas are there).  Launched like t
 ``(g, c)`` owning the :data:`~.scan_gpu.STATES` states ``n0 + k`` of channel ``d0 + c``.
 
 The thread walks the sequence backwards one ``WINDOW`` (16 steps) at a time.  Per window the block
-stages the window's ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) and the ``B``/``C``
-rows into shared memory (``B``/``C`` as ``[step, state row]``: a thread's 4 states at a step are one
-128-bit read), each thread loading its own rows and elements with plain loads that are all
-issued together (one memory latency a window, hidden by the block's other warps and the SM's second
-block; a window is ~45 instructions x 64 state-steps a thread), then one block barrier.  Shared
+stages, in two phases: first the raw ``delta``, ``u``, ``dy`` and ``z`` of the window, each thread
+loading its slots along ``u``'s contiguous axis (:func:`staging_slots`: 32 lanes on the channels of
+a step for time-major sequences, 16 lanes on the steps of a channel for ``(batch, dim, L)`` ones,
+so both read whole sectors and nothing is copied), every load predicated and independent (one
+memory latency a window), into the history's free slots, swizzled (:func:`raw_slot`) so that
+neither layout's stores conflict in a bank; then (after a barrier when staged along time) each
+warp computes ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) for the rows it
+finishes, into ``[step, channel]`` buffers; the ``B``/``C`` rows go to ``[step, state row]``
+buffers (a thread's 4 states at a step are one 128-bit read); then one block barrier.  Shared
 memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` adds a block barrier
-after every store: ~44 a window in the first version of this kernel); the kernel's own two barriers
-a window are all it needs.
+after every store: ~44 a window in the first version of this kernel); the kernel's own barriers
+(two a window, three when staged along time) are all it needs.
 
 Each thread keeps a *history* of its states in shared memory, its own slots ``[step, thread, state]``
 (128-bit stores and loads, no barrier): it advances the forward's checkpoint ``h_ckpt`` through the
@@ -26,8 +30,8 @@ advanced again from the checkpoint.  This replaced (measured on an H100, see the
 4-step pieces from per-piece states kept in registers, which cost 44.6 instructions a state-step
 against 35 now (sm_90, 256 threads, the whole window loop) and spilled at the 128-register cap.
 Kernels are made per block size and history by :func:`tiled_backward` (the shared buffers are sized by
-both).  Lanes past the last channel stage
-zeros, so they add nothing to the sums over channels.  The sums:
+both).  Lanes past the last channel stage zeros, so they add nothing to the sums over channels.
+The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
   after a second barrier, the warp that staged a row sums it over the warps and finishes it (``dt``,
