@@ -59,7 +59,7 @@ import warp as wp
 from .scan_forward import WINDOW, sigmoid, softplus
 
 __all__ = ["CHANNELS", "CHUNK", "FORWARD_SHARED_ELEMENTS", "LOG2E", "MAX_WARPS", "STATES", "block_sync", "exp2", "load_at", "load_or_zero",
-           "offset3", "offset4", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size",
+           "offset3", "offset4", "shared_get4", "shared_put", "staged_element", "staged_row", "step_size", "sum_over_warps",
            "store_at", "thread_layout", "threads_per_block", "tiled_forward"]
 
 # hand-written adjoints only (the backward kernels): no generated adjoint code
@@ -267,6 +267,17 @@ def load_or_zero(x: wp.array(dtype=Any), i: int):
 
 
 @wp.func
+def sum_over_warps(red: Any, row: int, groups: int, warp_stride: int, zero: Any):
+    """``sum_w red[w * warp_stride + row]`` over the block's ``groups`` warps: a row of per-warp shared sums
+    (the loop unrolls over :data:`MAX_WARPS`; ``groups`` is a constant of the compiled module)."""
+    s = zero
+    for w in range(MAX_WARPS):
+        if w < groups:
+            s += red[w * warp_stride + row]
+    return s
+
+
+@wp.func
 def staged_row(j: int, g: int, groups: int, rows: int):
     """Row ``g + j * groups`` of a chunk of ``rows`` steps that warp ``g`` stages (and later finishes), or -1."""
     i = g + j * groups
@@ -468,10 +479,7 @@ def tiled_forward(
                     # (i & 7 == i here: the mask shows the compiler the shared indices are >= 0, which drops
                     # the negative-index wrap Warp emits on every tile read)
                     row = (i & (CHUNK - 1)) * CHANNELS + c
-                    s = zero
-                    for w in range(MAX_WARPS):
-                        if w < groups:
-                            s += red[w * CHUNK_CHANNELS + row]
+                    s = sum_over_warps(red, row, groups, CHUNK_CHANNELS, zero)
                     if direct != 0:
                         yv = s + skip * su[half + row]
                         if want_pre != 0:

@@ -75,6 +75,7 @@ from .scan_gpu import (
     staged_row,
     step_size,
     store_at,
+    sum_over_warps,
     thread_layout,
 )
 
@@ -515,12 +516,8 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                     # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
                     # the negative-index wrap Warp emits on every tile read)
                     row = (i & (WINDOW - 1)) * CHANNELS + c
-                    s1 = zero
-                    s2 = zero
-                    for v in range(GROUPS):
-                        s1 += red1[v * WINDOW_CHANNELS + row]
-                        s2 += red2[v * WINDOW_CHANNELS + row]
-                    s2 = s2 * u.dtype(LN2)
+                    s1 = sum_over_warps(red1, row, GROUPS, WINDOW_CHANNELS, zero)
+                    s2 = sum_over_warps(red2, row, GROUPS, WINDOW_CHANNELS, zero) * u.dtype(LN2)
                     if direct != 0:
                         # (this warp computed the row's dt and g; no thread rewrites them before the next window's
                         # second barrier, or, staged along time, its first)
