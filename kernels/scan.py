@@ -95,6 +95,33 @@ def checkpoint_shape(batch: int, length: int, n_state: int, dim: int) -> tuple[i
     return (batch, -(-length // WINDOW), n_state, dim)
 
 
+def _check_arrays(u: wp.array, A: wp.array, **arrays: wp.array | None) -> None:
+    """Clear errors for raw-Warp arrays of the wrong shape, dtype or device: the kernels index them without
+    bounds checks.  ``u`` is ``(batch, L, dim)`` and ``A`` ``(dim, N)``; every other array (``None``: not given)
+    is checked against the shape its name has in the scan's API."""
+    if u.ndim != 3:
+        raise ValueError(f"u: expected a (batch, L, dim) array, got shape {tuple(u.shape)}")
+    batch, length, dim = u.shape
+    if A.ndim != 2 or A.shape[0] != dim:
+        raise ValueError(f"A: expected shape ({dim}, N) for u of shape {tuple(u.shape)}, got {tuple(A.shape)}")
+    n_state = A.shape[1]
+    sequence, states, channels = (batch, length, dim), (batch, n_state, length), (dim,)
+    expected = {"delta": sequence, "dy": sequence, "du": sequence, "ddelta": sequence, "z": sequence, "dz": sequence,
+                "y": sequence, "dt": sequence, "y_pre": sequence, "B": states, "C": states, "dB": states, "dC": states,
+                "D": channels, "dD": channels, "delta_bias": channels, "ddelta_bias": channels, "dA": (dim, n_state),
+                "last_state": (batch, dim, n_state), "dlast_state": (batch, dim, n_state)}
+    for name, a in (("A", A), *arrays.items()):
+        if a is None:
+            continue
+        if name != "A" and tuple(a.shape) != expected[name]:
+            raise ValueError(f"{name}: expected shape {expected[name]} for u {tuple(u.shape)} and A {tuple(A.shape)}, "
+                             f"got {tuple(a.shape)}")
+        if a.dtype != u.dtype:
+            raise ValueError(f"{name}: expected dtype {u.dtype.__name__} (u's), got {a.dtype.__name__}")
+        if a.device != u.device:
+            raise ValueError(f"{name}: expected device {u.device} (u's), got {a.device}")
+
+
 def _check_checkpoints(h_ckpt: wp.array | None, u: wp.array, A: wp.array) -> None:
     if h_ckpt is not None:
         batch, length, dim = u.shape
@@ -172,7 +199,7 @@ def _tiled_history(history: int | None, device, itemsize: int, groups: int) -> i
     if history is None:
         return HISTORY_STEPS[0] if limit is None else backward_history(limit, itemsize, groups)
     if history not in HISTORY_STEPS_FOR_GROUPS[groups]:
-        raise ValueError(f"tiled_history={history}: blocks of {groups} warps (N = {4 * groups}) keep one of "
+        raise ValueError(f"tiled_history={history}: blocks of {groups} warps (N <= {4 * groups}) keep one of "
                          f"{HISTORY_STEPS_FOR_GROUPS[groups]} steps")
     if limit is not None and tiled_shared_bytes(itemsize, groups, history)[1] > limit:
         raise ValueError(f"tiled_history={history}: the tiled backward's blocks of {groups} warps would need "
@@ -290,6 +317,8 @@ def selective_scan_forward(
     and kept alive by the tape.
     """
     device, dtype = u.device, u.dtype
+    _check_arrays(u, A, delta=delta, B=B, C=C, y=y, D=D, z=z, delta_bias=delta_bias, dt=dt, y_pre=y_pre,
+                  last_state=last_state)
     batch, length, dim = u.shape
     _check_impl("impl", impl, FORWARD_IMPLS)
     inputs = {name: a for name, a in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C), ("D", D), ("z", z),
@@ -413,6 +442,8 @@ def selective_scan_backward(
     ``ddelta_bias`` are overwritten.  ``dD`` / ``dz`` / ``ddelta_bias`` are required exactly when
     ``D`` / ``z`` / ``delta_bias`` are given.
     """
+    _check_arrays(u, A, dy=dy, delta=delta, dt=dt, B=B, C=C, du=du, ddelta=ddelta, dA=dA, dB=dB, dC=dC, D=D, dD=dD,
+                  z=z, y_pre=y_pre, dz=dz, delta_bias=delta_bias, ddelta_bias=ddelta_bias, dlast_state=dlast_state)
     device, dtype = u.device, u.dtype
     batch, length, dim = u.shape
     n_state = A.shape[1]

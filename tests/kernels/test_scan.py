@@ -517,7 +517,8 @@ def test_tiled_history_is_checked():
     from egoflow_warp.kernels.scan import backward_history, tiled_shared_bytes
     from egoflow_warp.kernels.torch_bridge import to_warp
 
-    t = {k: to_warp(v) for k, v in _good().items()}
+    # time-major sequences, (batch, L, dim), as the raw entry points take them
+    t = {k: to_warp(v.transpose(1, 2).contiguous() if k in ("u", "delta") else v) for k, v in _good().items()}
     with pytest.raises(ValueError, match="^tiled_history must be one of"):
         selective_scan_backward(t["u"], t["u"], t["delta"], None, t["A"], t["B"], t["C"], t["u"], t["delta"], t["A"],
                                 t["B"], t["C"], impl="tiled", tiled_history=5)
@@ -527,11 +528,45 @@ def test_tiled_history_is_checked():
     assert HISTORY_STEPS_FOR_GROUPS == {1: (16,), 2: (16, 8), 4: (16, 8, 4), 8: (16, 8, 4)}
     with pytest.raises(ValueError, match="cannot hold a window's staging"):
         tiled_backward(1, 8)
+    with pytest.raises(ValueError, match=r"^tiled_history=8: blocks of 1 warps \(N <= 4\) keep one of \(16,\)"):
+        selective_scan_backward(t["u"], t["u"], t["delta"], None, t["A"], t["B"], t["C"], t["u"], t["delta"], t["A"],
+                                t["B"], t["C"], impl="tiled", tiled_history=8)
     # the longest history whose block fits; None where not even the shortest does
     need = {h: tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)}
     assert need[16] > need[8] > need[4]
     assert [backward_history(need[h], 4, 8) for h in (16, 8, 4)] == [16, 8, 4]
     assert backward_history(need[4] - 1, 4, 8) is None and backward_history(need[16] - 1, 4, 8) == 8
+
+
+@pytest.mark.parametrize("name,shape", [("u", (2, 5)), ("A", (4, 4)), ("delta", (2, 5, 4)), ("B", (2, 4, 6)),
+                                        ("dy", (2, 3, 5)), ("dA", (4, 3)), ("dC", (2, 5, 4)), ("dlast_state", (2, 4, 3))])
+def test_raw_backward_rejects_wrong_shapes(name, shape):
+    # the kernels index without bounds checks: every array's shape is checked against u (batch, L, dim) and A (dim, N)
+    from egoflow_warp.kernels import selective_scan_backward
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    batch, length, dim, n_state = 2, 5, 3, 4
+    shapes = {"dy": (batch, length, dim), "u": (batch, length, dim), "delta": (batch, length, dim), "A": (dim, n_state),
+              "B": (batch, n_state, length), "C": (batch, n_state, length), "du": (batch, length, dim),
+              "ddelta": (batch, length, dim), "dA": (dim, n_state), "dB": (batch, n_state, length),
+              "dC": (batch, n_state, length), "dlast_state": (batch, dim, n_state)}
+    shapes[name] = shape
+    a = {k: to_warp(torch.rand(s, dtype=torch.float64)) for k, s in shapes.items()}
+    args = [a[k] for k in ("dy", "u", "delta")] + [None] + [a[k] for k in ("A", "B", "C", "du", "ddelta", "dA", "dB", "dC")]
+    with pytest.raises(ValueError, match=f"^{name}: expected"):
+        selective_scan_backward(*args, dlast_state=a["dlast_state"])
+
+
+def test_raw_forward_rejects_wrong_dtype_and_shape():
+    from egoflow_warp.kernels import selective_scan_forward
+    from egoflow_warp.kernels.torch_bridge import to_warp
+
+    u = to_warp(torch.rand(2, 5, 3, dtype=torch.float64))
+    A, B = to_warp(-torch.rand(3, 4, dtype=torch.float64)), to_warp(torch.rand(2, 4, 5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="^D: expected dtype float64"):
+        selective_scan_forward(u, u, A, B, B, u, D=to_warp(torch.rand(3)))
+    with pytest.raises(ValueError, match=r"^y: expected shape \(2, 5, 3\)"):
+        selective_scan_forward(u, u, A, B, B, to_warp(torch.rand(2, 3, 5, dtype=torch.float64)))
 
 
 def test_raw_entry_points_reject_wrong_checkpoint_shape():
