@@ -62,6 +62,8 @@ import warp as wp
 
 from .scan_forward import WINDOW, gate_slope, sigmoid
 from .scan_gpu import (
+    _GET4_F32,
+    _GET4_F64,
     CHANNELS,
     LOG2E,
     STATES,
@@ -170,16 +172,8 @@ def backward_shared_elements(groups: int, history: int) -> int:
 
 
 # 128-bit shared loads and stores of a thread's 4 states: native functions need concrete tile types, so one
-# overload per buffer shape the kernels allocate (the B/C rows of 1-8 warps, the histories)
-_GET4 = """
-#if defined(__CUDA_ARCH__)
-    const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);
-    {loads}
-#else
-    const wp::{T}* p = t.data.ptr + i;
-    return wp::vec_t<4, wp::{T}>(p[0], p[1], p[2], p[3]);
-#endif
-"""
+# overload per buffer shape the kernels allocate (the B/C rows of 1-8 warps, the histories); the loads are the
+# forward's snippets (scan_gpu.shared_get4, on its one B/C shape)
 _PUT4 = """
 #if defined(__CUDA_ARCH__)
     {vec}* p = reinterpret_cast<{vec}*>(t.data.ptr + i);
@@ -189,9 +183,6 @@ _PUT4 = """
         t.data.ptr[i + k] = v[k];
 #endif
 """
-_GET4_F32 = _GET4.format(vec="float4", T="float32", loads="const float4 v = p[0]; return wp::vec_t<4, wp::float32>(v.x, v.y, v.z, v.w);")
-_GET4_F64 = _GET4.format(vec="double2", T="float64",
-                         loads="const double2 v0 = p[0], v1 = p[1]; return wp::vec_t<4, wp::float64>(v0.x, v0.y, v1.x, v1.y);")
 _PUT4_F32 = _PUT4.format(vec="float4", stores="p[0] = make_float4(v[0], v[1], v[2], v[3]);")
 _PUT4_F64 = _PUT4.format(vec="double2", stores="p[0] = make_double2(v[0], v[1]); p[1] = make_double2(v[2], v[3]);")
 
@@ -335,8 +326,8 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         bias = load_or_zero(delta_bias, dc)
         skip = load_or_zero(D, dc)
         # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
-        # the two block_sync()s of a window order every write before its reads, and a window's reads of the
-        # per-warp sums before the next window's writes
+        # the block_sync()s of a window (two, three when staged along time) order every write before its reads,
+        # and a window's reads of the per-warp sums before the next window's writes
         sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
         sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
         sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
