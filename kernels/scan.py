@@ -39,7 +39,6 @@ from .scan_gpu_backward import (
     backward_shared_elements,
     sum_batch,
     sum_channel_tiles,
-    sum_state_blocks,
     tiled_backward,
 )
 from .tape_utils import accumulate_into, active_tape
@@ -240,6 +239,14 @@ class _TiledPlan:
     @property
     def block_dim(self) -> int:
         return 32 * self.groups
+
+
+def _arrivals(plan: _TiledPlan, batch: int, device) -> wp.array:
+    """The zeroed ``(batch, d_tiles)`` counters of the state blocks done, through which the last block of each
+    ``(b, dtile)`` finishes the sums over the state blocks (empty when one block holds every state)."""
+    if plan.state_blocks == 1:
+        return wp.empty((0, 0), dtype=wp.int32, device=device)
+    return wp.zeros((batch, plan.d_tiles), dtype=wp.int32, device=device)
 
 
 @contextlib.contextmanager
@@ -473,12 +480,6 @@ def selective_scan_backward(
             a.zero_()
     use_softplus = int(bool(delta_softplus))
 
-    def finish_outside_recurrence(g: wp.array) -> None:
-        """The skip term, the softplus and the bias (``lane_backward_finish``), from ``g`` = dL/d y_pre."""
-        _launch(lane_backward_finish, dim=(batch, dim),
-                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
-                device=device)
-
     if impl == "sequential":
         if dt is None:
             dt = wp.empty((batch, length, dim), dtype=dtype, device=device)
@@ -488,7 +489,10 @@ def selective_scan_backward(
             a.zero_()
         _launch(lane_backward, dim=(batch, -(-n_state // STATE_GROUP), dim),
                 inputs=[u, dt, A, B, C, g, h_ckpt, q_end, has_q_end, du, ddelta, dA, dB, dC], device=device)
-        finish_outside_recurrence(g)
+        # the skip term, the softplus and the bias
+        _launch(lane_backward_finish, dim=(batch, dim),
+                inputs=[u, delta, g, d_arr, has_D, bias, has_bias, use_softplus, du, ddelta, dD_arr, dbias_arr],
+                device=device)
         return
     plan = _TiledPlan.of(dim, n_state)
     history = _tiled_history(tiled_history, device, itemsize, plan.groups)
@@ -498,6 +502,7 @@ def selective_scan_backward(
     dz_arr = dz if has_z else _empty_like_dims(3, dtype, device)
     s_part = (_empty_like_dims(4, dtype, device) if direct
               else wp.empty((2 * plan.state_blocks, batch, length, dim), dtype=dtype, device=device))
+    arrivals = _arrivals(plan, batch, device)
     dA_part = wp.empty((batch, n_state, dim), dtype=dtype, device=device)
     dB_part = wp.empty((plan.d_tiles, batch, n_state, length), dtype=dtype, device=device)
     dC_part = wp.empty((plan.d_tiles, batch, n_state, length), dtype=dtype, device=device)
@@ -505,14 +510,10 @@ def selective_scan_backward(
         _launch_tiled(
             tiled_backward(plan.groups, history), dim=plan.grid(batch), block_dim=plan.block_dim,
             inputs=[u, delta, A, B, C, d_arr, z_arr, has_z, pre, bias, use_softplus, dy, time_contiguous(u), h_ckpt, q_end,
-                    has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, dA_part, dB_part,
+                    has_q_end, direct, du, ddelta, dz_arr, dD_arr, dbias_arr, s_part, arrivals, dA_part, dB_part,
                     dC_part],
             device=device,
         )
-    if not direct:  # several state blocks: add their sums, then the sequential schedule's finish
-        _launch(sum_state_blocks, dim=(batch, length, dim), inputs=[s_part, u, delta, bias, use_softplus, du, ddelta],
-                device=device)
-        finish_outside_recurrence(_gate_adjoint(dy, z, y_pre, dz, dtype, device))
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dB_part, dB], device=device)
     _launch(sum_channel_tiles, dim=(batch, n_state, length), inputs=[dC_part, dC], device=device)
     _launch(sum_batch, dim=(n_state, dim), inputs=[dA_part, dA], device=device)

@@ -214,6 +214,62 @@ def store_at(x: Any, offset: wp.int64, v: Any):
     ...
 
 
+_LOAD_CG = """
+#if defined(__CUDA_ARCH__)
+    return __ldcg(wp::data_at_byte_offset(x, offset));  // from L2: written by other blocks during this launch
+#else
+    return *wp::data_at_byte_offset(x, offset);
+#endif
+"""
+
+
+@wp.func_native(_LOAD_CG)
+def load_cg(x: wp.array4d(dtype=wp.float32), offset: wp.int64) -> wp.float32:
+    """The element of ``x`` at byte ``offset``, read past the SM's L1 (values other blocks wrote in this launch)."""
+    ...
+
+
+@wp.func_native(_LOAD_CG)
+def load_cg(x: wp.array4d(dtype=wp.float64), offset: wp.int64) -> wp.float64:  # noqa: F811 (float64 overload)
+    """Float64 overload of :func:`load_cg`."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    __threadfence();
+#endif
+""")
+def thread_fence():
+    """``__threadfence()``: this thread's global writes are seen by the whole device before its later ones (the
+    CPU's fibers of a block run in turn: nothing to order)."""
+    ...
+
+
+@wp.func_native("t.data.ptr[i] = v;")
+def shared_put_int(t: Any, i: int, v: int):
+    """``t[i] = v`` into a 1-D shared ``int`` tile without a block barrier (like :func:`shared_put`)."""
+    ...
+
+
+@wp.func
+def last_to_arrive(arrivals: wp.array2d(dtype=wp.int32), b: int, dtile: int, lane: int, ticket: Any, blocks: int):
+    """Whether this block is the last of the ``blocks`` state blocks of ``(b, dtile)`` to get here, called by every
+    thread of the block once its partial sums are written (``arrivals`` zeroed before the launch; ``ticket`` a
+    shared ``int`` tile of 1).  The writes of every block that arrived before are then visible to this one: each
+    thread fences before lane 0 takes the block's ticket (an atomic add), and the last block fences again before
+    it reads (the threadfence-reduction pattern; the sums are then added in a fixed order: deterministic)."""
+    thread_fence()
+    block_sync()
+    if lane == 0:
+        shared_put_int(ticket, 0, wp.atomic_add(arrivals, b, dtile, 1))
+    block_sync()
+    last = ticket[0] == blocks - 1
+    if last:
+        thread_fence()
+    return last
+
+
 _GET4 = """
 #if defined(__CUDA_ARCH__)
     const {vec}* p = reinterpret_cast<const {vec}*>(t.data.ptr + i);  // {n} x 128-bit shared load

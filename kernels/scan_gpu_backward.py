@@ -35,9 +35,9 @@ The sums:
 
 * over the states (``du``, ``ddelta``): per thread over its states into per-warp shared rows, then,
   after a second barrier, the warp that staged a row sums it over the warps and finishes it (``dt``,
-  ``D``, softplus derivative) when one state block holds every state, else writes partial sums that
-  :data:`sum_state_blocks` adds up for the sequential schedule's
-  :data:`~.scan_backward.lane_backward_finish` (skip term, softplus);
+  ``D``, softplus derivative) when one state block holds every state; else it writes partial sums, and
+  the last of a ``(b, dtile)``'s state blocks to finish (an atomic ticket after a ``__threadfence``) adds
+  them up in state-block order and finishes the whole sequence at the end of the kernel;
 * over the channels (``dB``, ``dC``): at every step the 8 values of a thread (4 ``dB`` and 4 ``dC``
   terms) are summed over the 32 lanes of its warp by :func:`lane_sums` (a transposing butterfly of
   warp shuffles: 9 shuffles for 8 sums); every 4 steps each lane stores one of the 32 sums (8 rows x 4
@@ -69,7 +69,9 @@ from .scan_gpu import (
     STATES,
     block_sync,
     exp2,
+    last_to_arrive,
     load_at,
+    load_cg,
     load_or_zero,
     offset3,
     offset4,
@@ -82,7 +84,7 @@ from .scan_gpu import (
 )
 
 __all__ = ["HISTORY_STEPS", "HISTORY_STEPS_FOR_GROUPS", "LN2", "backward_shared_elements", "history_fits_staging",
-           "lane_sums", "sum_batch", "sum_channel_tiles", "sum_state_blocks", "tiled_backward"]
+           "lane_sums", "sum_batch", "sum_channel_tiles", "tiled_backward"]
 
 wp.set_module_options({"enable_backward": False})
 
@@ -163,11 +165,12 @@ HISTORY_STEPS_FOR_GROUPS = {gr: tuple(h for h in HISTORY_STEPS if history_fits_s
 
 def backward_shared_elements(groups: int, history: int) -> int:
     """Shared-memory elements of one block of :func:`tiled_backward` ``(groups, history)`` (a test checks them
-    against the kernel's ``wp.tile_zeros`` buffers): ``dt``, ``dt * u`` and ``g`` ([step, channel]), ``B`` and
-    ``C`` ([step, state row]), the two per-warp sums ([warp, step, channel]) and the states of ``history``
-    steps ([step, thread, state]).  Float32 bytes for 8 warps: 106 / 74 / 58 KB for a history of 16 / 8 / 4."""
+    against the kernel's ``wp.tile_empty`` buffers): ``dt``, ``dt * u``, ``g``, ``u`` and the softplus slope
+    ([step, channel]), ``B`` and ``C`` ([step, state row]), the two per-warp sums ([warp, step, channel]) and the
+    states of ``history`` steps ([step, thread, state]); plus one ``int`` (the block's ticket), not counted.
+    Float32 bytes for 8 warps: 110 / 78 / 62 KB for a history of 16 / 8 / 4 (two blocks an SM on an H100)."""
     threads = int(CHANNELS) * groups
-    return (3 * int(WINDOW_CHANNELS) + 2 * int(WINDOW) * groups * int(STATES) + 2 * groups * int(WINDOW_CHANNELS)
+    return (5 * int(WINDOW_CHANNELS) + 2 * int(WINDOW) * groups * int(STATES) + 2 * groups * int(WINDOW_CHANNELS)
             + history * threads * int(STATES))
 
 
@@ -209,6 +212,15 @@ for _SHAPE in sorted({int(WINDOW) * gr * int(STATES) for gr in (1, 2, 4, 8)}
     def shared_put4(t: wp.tile(dtype=wp.float64, shape=(_SHAPE,)), i: int, v: wp.vec4d):  # noqa: F811
         """Float64 overload of :func:`shared_put4`."""
         ...
+
+
+@wp.func
+def load_if(valid: bool, x: Any, offset: wp.int64):
+    """The element of ``x`` at byte ``offset`` (:func:`~.scan_gpu.load_at`) where ``valid``, else 0."""
+    v = x.dtype(0.0)
+    if valid:
+        v = load_at(x, offset)
+    return v
 
 
 @wp.func
@@ -264,6 +276,7 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
     HISTORY = wp.constant(history)
     SEGMENTS = wp.constant(int(WINDOW) // history)
     HISTORY_STATES = wp.constant(history * threads * int(STATES))
+    SLOTS = wp.constant(int(WINDOW) // groups)  # staging slots of a thread per sequence and window
 
     @wp.kernel(name=f"tiled_backward_{groups}w{history}h", module="unique", enable_backward=False,
                module_options={"fast_math": True}, cuda_max_registers=128)
@@ -284,13 +297,14 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         h_ckpt: wp.array4d(dtype=Any),  # (B, nW, N, D) state before each window (saved by the forward)
         q_end: wp.array3d(dtype=Any),  # (B, D, N) dL/d last_state, or empty
         has_q_end: int,
-        direct: int,  # 1: one state block holds every state: finish du/ddelta/dD/dbias here
-        du: wp.array3d(dtype=Any),  # (B, L, D) out when direct
-        ddelta: wp.array3d(dtype=Any),  # (B, L, D) out when direct
-        dz: wp.array3d(dtype=Any),  # (B, L, D) out when has_z and direct (written by state block 0)
-        dD: wp.array(dtype=Any),  # (D,) accumulated when direct (zeroed by the caller); empty without D
-        dbias: wp.array(dtype=Any),  # (D,) accumulated when direct; empty without delta_bias
-        s_part: wp.array4d(dtype=Any),  # (2 * state_blocks, B, L, D) out when not direct: sums over the block's states
+        direct: int,  # 1: one state block holds every state: finish du/ddelta/dD/dbias window by window
+        du: wp.array3d(dtype=Any),  # (B, L, D) out
+        ddelta: wp.array3d(dtype=Any),  # (B, L, D) out
+        dz: wp.array3d(dtype=Any),  # (B, L, D) out when has_z (written by state block 0)
+        dD: wp.array(dtype=Any),  # (D,) accumulated (zeroed by the caller); empty without D
+        dbias: wp.array(dtype=Any),  # (D,) accumulated (zeroed by the caller); empty without delta_bias
+        s_part: wp.array4d(dtype=Any),  # (2 * state_blocks, B, L, D) when not direct: sums over each block's states
+        arrivals: wp.array2d(dtype=wp.int32),  # (B, n_dtiles) zeros when not direct: state blocks done
         dA_part: wp.array3d(dtype=Any),  # (B, N, D) out: sum over t of dA terms
         dB_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out: sum over the tile's channels
         dC_part: wp.array4d(dtype=Any),  # (n_dtiles, B, N, L) out
@@ -327,19 +341,21 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         skip = load_or_zero(D, dc)
         # flat shared buffers, written with shared_put (no block barrier per store, unlike Warp's tile[i] = v):
         # the block_sync()s of a window (two, three when staged along time) order every write before its reads,
-        # and a window's reads of the per-warp sums before the next window's writes
-        sdt = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
-        sdu = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
-        sg = wp.tile_zeros(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
-        sB = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")  # [step, state row]
-        sC = wp.tile_zeros(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
-        red1 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
-        red2 = wp.tile_zeros(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
+        # and a window's reads of the per-warp sums before the next window's writes.  Uninitialised (tile_empty):
+        # every element is written before it is read, and zeroing 110 KB cost 7% of the kernel's instructions at
+        # the paper's shape (5 windows a block; Nsight source counters on an H200)
+        sdt = wp.tile_empty(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt, [step, channel]
+        sdu = wp.tile_empty(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dt * u
+        sg = wp.tile_empty(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # dy * silu(z)
+        suv = wp.tile_empty(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # u (the direct finish)
+        sslope = wp.tile_empty(shape=(WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # d softplus / dx
+        sB = wp.tile_empty(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")  # [step, state row]
+        sC = wp.tile_empty(shape=(STATE_ROWS,), dtype=u.dtype, storage="shared")
+        red1 = wp.tile_empty(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # per warp: sum_n dh B
+        red2 = wp.tile_empty(shape=(WARP_WINDOW_CHANNELS,), dtype=u.dtype, storage="shared")  # sum_n (A log2 e) dh e h
         # the states before each step of a segment, [step, thread, state]: this thread's own slots (no barrier)
-        hist = wp.tile_zeros(shape=(HISTORY_STATES,), dtype=u.dtype, storage="shared")
-        # registers: what the finish of the current window needs (the rows this warp stages)
-        cu = wp.vector(dtype=u.dtype, length=WINDOW)
-        craw = wp.vector(dtype=u.dtype, length=WINDOW)
+        hist = wp.tile_empty(shape=(HISTORY_STATES,), dtype=u.dtype, storage="shared")
+        ticket = wp.tile_empty(shape=(1,), dtype=int, storage="shared")  # this block's arrival (not direct)
         d0 = dtile * CHANNELS
         # the window elements this thread stages (staging_slots): slot j is step i0 + j * ji of channel ch0 + j * jc
         i0, ch0, ji, jc = staging_slots(lane, g, c, GROUPS, seq_tc)
@@ -347,158 +363,147 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         js_u = offset3(u, 0, ji, jc)
         js_y = offset3(dy, 0, ji, jc)
         js_z = offset3(z, 0, ji, jc)
-        # the first slot's byte offsets in the last window, and their step back per window (uniform)
-        t_last = ((L - 1) >> 4) * WINDOW  # (L - 1) // WINDOW * WINDOW
-        o_d = offset3(delta, b, t_last + i0, d0 + ch0)
-        o_u = offset3(u, b, t_last + i0, d0 + ch0)
-        o_y = offset3(dy, b, t_last + i0, d0 + ch0)
-        o_z = offset3(z, b, t_last + i0, d0 + ch0)
-        w_d = offset3(delta, 0, WINDOW, 0)
-        w_u = offset3(u, 0, WINDOW, 0)
-        w_y = offset3(dy, 0, WINDOW, 0)
-        w_z = offset3(z, 0, WINDOW, 0)
+        # what a window reads from global memory, loaded one window ahead: the raw delta, u, dy and z of this
+        # thread's staging slots, its two B and two C elements, the checkpoint of its states
+        pre_d = wp.vector(dtype=u.dtype, length=SLOTS)
+        pre_u = wp.vector(dtype=u.dtype, length=SLOTS)
+        pre_y = wp.vector(dtype=u.dtype, length=SLOTS)
+        pre_z = wp.vector(dtype=u.dtype, length=SLOTS)
+        pre_bc = wp.vector(dtype=u.dtype, length=4)  # B at steps ib and ib + 8, then C
+        pre_h = wp.vector(dtype=u.dtype, length=STATES)
         dD_acc = zero
         dbias_acc = zero
         n_win = (L + WINDOW - 1) // WINDOW
-        for wi in range(n_win):
-            w = n_win - 1 - wi
+        # software pipelined: iteration wi computes window n_win - wi (none in the first iteration) after issuing the
+        # loads of window n_win - 1 - wi (none in the last), so that a window's memory latency passes during the
+        # previous window's finish instead of stalling its staging (18% of the stall samples before, Nsight on an
+        # H200 at the paper's shape)
+        for wi in range(n_win + 1):
+            w = n_win - wi
             t0 = w * WINDOW
-            # stage window w, first its raw [step, channel] elements, each sequence read along its contiguous axis
-            # (staging_slots): every load of the window is independent of the others and predicated, not branched
-            # around, so all are issued at once (one memory latency a window, hidden by the block's other warps and
-            # the SM's other blocks); into the history's first slots (free until the window's states are stored),
-            # swizzled (raw_slot) so that neither layout's stores conflict in a bank
-            for j in range(WINDOW // GROUPS):
-                i = i0 + j * ji
-                ch = ch0 + j * jc
-                slot = raw_slot(i, ch)
-                valid = t0 + i < L and d0 + ch < n_dim
-                x = zero
-                if valid:
-                    x = load_at(delta, o_d + wp.int64(j) * js_d)
-                shared_put(hist, slot, x)
-                x = zero
-                if valid:
-                    x = load_at(u, o_u + wp.int64(j) * js_u)
-                shared_put(hist, WINDOW_CHANNELS + slot, x)
-                x = zero
-                if valid:
-                    x = load_at(dy, o_y + wp.int64(j) * js_y)
-                shared_put(hist, 2 * WINDOW_CHANNELS + slot, x)
-                if has_z != 0:
-                    x = zero
-                    if valid:
-                        x = load_at(z, o_z + wp.int64(j) * js_z)
-                    shared_put(hist, 3 * WINDOW_CHANNELS + slot, x)
-            o_d = o_d - w_d  # the next window's (one window back along time)
-            o_u = o_u - w_u
-            o_y = o_y - w_y
-            o_z = o_z - w_z
-            if seq_tc != 0:  # (else each thread computes on the elements it staged)
+            if wi > 0:
+                # stage window w: its raw [step, channel] elements into the history's first slots (free until the
+                # window's states are stored), swizzled (raw_slot) so that neither layout's stores conflict in a bank
+                for j in range(SLOTS):
+                    slot = raw_slot(i0 + j * ji, ch0 + j * jc)
+                    shared_put(hist, slot, pre_d[j])
+                    shared_put(hist, WINDOW_CHANNELS + slot, pre_u[j])
+                    shared_put(hist, 2 * WINDOW_CHANNELS + slot, pre_y[j])
+                    if has_z != 0:
+                        shared_put(hist, 3 * WINDOW_CHANNELS + slot, pre_z[j])
+                if seq_tc != 0:  # (else each thread computes on the elements it staged)
+                    block_sync()
+                # then the rows this warp stages (and finishes), one channel a lane: dt (0 past L), dt * u,
+                # g = dy * silu(z) (and dz)
+                for j in range(WINDOW):
+                    i = staged_row(j, g, GROUPS, WINDOW)
+                    if i >= 0:
+                        slot = raw_slot(i, c)
+                        raw = hist[slot] + bias
+                        uv = hist[WINDOW_CHANNELS + slot]
+                        dyv = hist[2 * WINDOW_CHANNELS + slot]
+                        dtv = zero
+                        gv = zero
+                        if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
+                            dtv = step_size(raw, use_softplus)
+                            gv = dyv
+                            if has_z != 0:
+                                zv = hist[3 * WINDOW_CHANNELS + slot]
+                                gv = dyv * silu(zv)
+                                if sblock == 0:
+                                    pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
+                                    store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
+                        row = (i & (WINDOW - 1)) * CHANNELS + c
+                        shared_put(sdt, row, dtv)
+                        shared_put(sdu, row, dtv * uv)
+                        shared_put(sg, row, gv)
+                        if direct != 0:  # (in shared memory, not 32 registers held through the window)
+                            shared_put(suv, row, uv)
+                            shared_put(sslope, row, softplus_slope(raw, use_softplus))
+                rowb = ib * ROWS + g * STATES + kb  # [step, state row]: steps ib and ib + 8 of state row kb
+                shared_put(sB, rowb, pre_bc[0])
+                shared_put(sB, rowb + 8 * ROWS, pre_bc[1])
+                shared_put(sC, rowb, pre_bc[2])
+                shared_put(sC, rowb + 8 * ROWS, pre_bc[3])
+                h0 = pre_h
                 block_sync()
-            # then the rows this warp stages (and finishes), one channel a lane: dt (0 past L), dt * u,
-            # g = dy * silu(z) (and dz)
-            for j in range(WINDOW):
-                i = staged_row(j, g, GROUPS, WINDOW)
-                if i >= 0:
-                    slot = raw_slot(i, c)
-                    raw = hist[slot] + bias
-                    uv = hist[WINDOW_CHANNELS + slot]
-                    dyv = hist[2 * WINDOW_CHANNELS + slot]
-                    dtv = zero
-                    gv = zero
-                    if t0 + i < L and d < n_dim:  # lanes past the last channel must add nothing to dB / dC
-                        dtv = step_size(raw, use_softplus)
-                        gv = dyv
-                        if has_z != 0:
-                            zv = hist[3 * WINDOW_CHANNELS + slot]
-                            gv = dyv * silu(zv)
-                            if sblock == 0 and direct != 0:  # else backward_prepare writes dz
-                                pre = load_at(y_pre, offset3(y_pre, b, t0 + i, d))
-                                store_at(dz, offset3(dz, b, t0 + i, d), dyv * gate_slope(zv, pre))
-                    row = (i & (WINDOW - 1)) * CHANNELS + c
-                    shared_put(sdt, row, dtv)
-                    shared_put(sdu, row, dtv * uv)
-                    shared_put(sg, row, gv)
-                    cu[j] = uv
-                    craw[j] = raw
-            rb0 = zero
-            rb1 = zero
-            rc0 = zero
-            rc1 = zero
-            if nb < N:
-                ob = offset3(Bm, b, nbc, t0 + ib)
-                oc = offset3(Cm, b, nbc, t0 + ib)
-                if t0 + ib < L:
-                    rb0 = load_at(Bm, ob)
-                    rc0 = load_at(Cm, oc)
-                if t0 + ib + 8 < L:
-                    rb1 = load_at(Bm, ob + offset3(Bm, 0, 0, 8))
-                    rc1 = load_at(Cm, oc + offset3(Cm, 0, 0, 8))
-            rowb = ib * ROWS + g * STATES + kb  # [step, state row]: steps ib and ib + 8 of state row kb
-            shared_put(sB, rowb, rb0)
-            shared_put(sB, rowb + 8 * ROWS, rb1)
-            shared_put(sC, rowb, rc0)
-            shared_put(sC, rowb + 8 * ROWS, rc1)
-            h0 = wp.vector(dtype=u.dtype, length=STATES)
-            ock = offset4(h_ckpt, b, w, n0, dc)
-            for k in range(STATES):
-                if n0 + k < N:
-                    h0[k] = load_at(h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
-            block_sync()
-            mine = zero  # this lane's dB / dC sum of the current 4 steps
-            for ss in range(SEGMENTS):  # unrolled: the segments of the window, from last to first
-                r0 = (SEGMENTS - 1 - ss) * HISTORY
-                # advance the checkpoint to the segment's end, keeping the state before each of its steps
-                h = wp.vector(dtype=u.dtype, length=STATES)
-                for k in range(STATES):
-                    h[k] = h0[k]
-                for i in range(WINDOW):  # unrolled; the steps past the segment fold away
-                    if i < r0 + HISTORY:
-                        if i >= r0:
-                            shared_put4(hist, ((i - r0) * threads + lane) * STATES, h)
+                mine = zero  # this lane's dB / dC sum of the current 4 steps
+                for ss in range(SEGMENTS):  # unrolled: the segments of the window, from last to first
+                    r0 = (SEGMENTS - 1 - ss) * HISTORY
+                    # advance the checkpoint to the segment's end, keeping the state before each of its steps
+                    h = wp.vector(dtype=u.dtype, length=STATES)
+                    for k in range(STATES):
+                        h[k] = h0[k]
+                    for i in range(WINDOW):  # unrolled; the steps past the segment fold away
+                        if i < r0 + HISTORY:
+                            if i >= r0:
+                                shared_put4(hist, ((i - r0) * threads + lane) * STATES, h)
+                            dtv = sdt[i * CHANNELS + c]
+                            duv = sdu[i * CHANNELS + c]
+                            bv = shared_get4(sB, i * ROWS + g * STATES)
+                            for k in range(STATES):
+                                h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
+                    # the reverse steps of the segment; hn = the state after the step (its dC term)
+                    hn = h
+                    for ii in range(HISTORY):
+                        i = r0 + HISTORY - 1 - ii
+                        hp = shared_get4(hist, ((i - r0) * threads + lane) * STATES)  # the state before step i
                         dtv = sdt[i * CHANNELS + c]
                         duv = sdu[i * CHANNELS + c]
-                        bv = shared_get4(sB, i * ROWS + g * STATES)
+                        gv = sg[i * CHANNELS + c]
+                        bs = shared_get4(sB, i * ROWS + g * STATES)
+                        cs = shared_get4(sC, i * ROWS + g * STATES)
+                        terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
+                        acc1 = zero
+                        acc2 = zero
                         for k in range(STATES):
-                            h[k] = exp2(dtv * a[k]) * h[k] + duv * bv[k]
-                # the reverse steps of the segment; hn = the state after the step (its dC term)
-                hn = h
-                for ii in range(HISTORY):
-                    i = r0 + HISTORY - 1 - ii
-                    hp = shared_get4(hist, ((i - r0) * threads + lane) * STATES)  # the state before step i
-                    dtv = sdt[i * CHANNELS + c]
-                    duv = sdu[i * CHANNELS + c]
-                    gv = sg[i * CHANNELS + c]
-                    bs = shared_get4(sB, i * ROWS + g * STATES)
-                    cs = shared_get4(sC, i * ROWS + g * STATES)
-                    terms = wp.vector(dtype=u.dtype, length=8)  # 4 dB terms, then 4 dC terms
-                    acc1 = zero
-                    acc2 = zero
-                    for k in range(STATES):
-                        e = exp2(dtv * a[k])
-                        dh = gv * cs[k] + q[k]
-                        acc1 += dh * bs[k]
-                        qk = e * dh
-                        q[k] = qk
-                        rh = qk * hp[k]
-                        acc2 += a[k] * rh
-                        dA_acc[k] = dA_acc[k] + dtv * rh
-                        terms[k] = dh * duv
-                        terms[k + 4] = gv * hn[k]
-                    hn = hp
-                    shared_put(red1, (g * WINDOW + i) * CHANNELS + c, acc1)
-                    shared_put(red2, (g * WINDOW + i) * CHANNELS + c, acc2)
-                    total = lane_sums(terms)
-                    if (c & 3) == (i & 3):
-                        mine = total
-                    if (i & 3) == 0:  # every 4 steps: each lane stores one of the 32 sums (8 rows x 4 steps)
-                        t = t0 + i + (c & 3)
-                        if t < L:
-                            if storeB:
-                                store_at(dB_part, oB + offset4(dB_part, 0, 0, 0, t), mine)
-                            if storeC:
-                                store_at(dC_part, oC + offset4(dC_part, 0, 0, 0, t), mine)
+                            e = exp2(dtv * a[k])
+                            dh = gv * cs[k] + q[k]
+                            acc1 += dh * bs[k]
+                            qk = e * dh
+                            q[k] = qk
+                            rh = qk * hp[k]
+                            acc2 += a[k] * rh
+                            dA_acc[k] = dA_acc[k] + dtv * rh
+                            terms[k] = dh * duv
+                            terms[k + 4] = gv * hn[k]
+                        hn = hp
+                        shared_put(red1, (g * WINDOW + i) * CHANNELS + c, acc1)
+                        shared_put(red2, (g * WINDOW + i) * CHANNELS + c, acc2)
+                        total = lane_sums(terms)
+                        if (c & 3) == (i & 3):
+                            mine = total
+                        if (i & 3) == 0:  # every 4 steps: each lane stores one of the 32 sums (8 rows x 4 steps)
+                            t = t0 + i + (c & 3)
+                            if t < L:
+                                if storeB:
+                                    store_at(dB_part, oB + offset4(dB_part, 0, 0, 0, t), mine)
+                                if storeC:
+                                    store_at(dC_part, oC + offset4(dC_part, 0, 0, 0, t), mine)
+            if wi < n_win:  # the loads of window w - 1, into registers
+                tn = t0 - WINDOW
+                o_d = offset3(delta, b, tn + i0, d0 + ch0)
+                o_u = offset3(u, b, tn + i0, d0 + ch0)
+                o_y = offset3(dy, b, tn + i0, d0 + ch0)
+                o_z = offset3(z, b, tn + i0, d0 + ch0)
+                # every load independent and predicated, not branched around, so all are issued at once
+                for j in range(SLOTS):
+                    valid = tn + i0 + j * ji < L and d0 + ch0 + j * jc < n_dim
+                    pre_d[j] = load_if(valid, delta, o_d + wp.int64(j) * js_d)
+                    pre_u[j] = load_if(valid, u, o_u + wp.int64(j) * js_u)
+                    pre_y[j] = load_if(valid, dy, o_y + wp.int64(j) * js_y)
+                    pre_z[j] = load_if(valid and has_z != 0, z, o_z + wp.int64(j) * js_z)
+                ob = offset3(Bm, b, nbc, tn + ib)
+                oc = offset3(Cm, b, nbc, tn + ib)
+                pre_bc[0] = load_if(nb < N and tn + ib < L, Bm, ob)
+                pre_bc[1] = load_if(nb < N and tn + ib + 8 < L, Bm, ob + offset3(Bm, 0, 0, 8))
+                pre_bc[2] = load_if(nb < N and tn + ib < L, Cm, oc)
+                pre_bc[3] = load_if(nb < N and tn + ib + 8 < L, Cm, oc + offset3(Cm, 0, 0, 8))
+                ock = offset4(h_ckpt, b, w - 1, n0, dc)
+                for k in range(STATES):
+                    pre_h[k] = load_if(n0 + k < N, h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
+            if wi == 0:
+                continue
             block_sync()
             # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
             for j in range(WINDOW):
@@ -514,10 +519,11 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                         # second barrier, or, staged along time, its first)
                         gv = sg[row]
                         dtv = sdt[row]
+                        uv = suv[row]
                         store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
-                        ddv = (cu[j] * s1 + s2) * softplus_slope(craw[j], use_softplus)
+                        ddv = (uv * s1 + s2) * sslope[row]
                         store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
-                        dD_acc += gv * cu[j]
+                        dD_acc += gv * uv
                         dbias_acc += ddv
                     else:
                         store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
@@ -526,11 +532,39 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
             for k in range(STATES):
                 if n0 + k < N:
                     dA_part[b, n0 + k, d] = dA_acc[k]
-            if direct != 0:
-                if D.shape[0] > 0:
-                    wp.atomic_add(dD, d, dD_acc)
-                if delta_bias.shape[0] > 0:
-                    wp.atomic_add(dbias, d, dbias_acc)
+        finishes = direct
+        if direct == 0:
+            # several state blocks: the last of the (b, dtile)'s blocks to get here adds their partial sums up, in
+            # state-block order (deterministic), and finishes du / ddelta / dD / dbias of the whole sequence (a
+            # kernel of its own and two of the sequential schedule's before; the sums are read while the other
+            # blocks compute, mostly from L2: a (b, dtile)'s state blocks are adjacent in the launch)
+            n_sblocks = s_part.shape[0] // 2
+            if last_to_arrive(arrivals, b, dtile, lane, ticket, n_sblocks):
+                finishes = 1
+                part = offset4(s_part, 1, 0, 0, 0)  # from one partial sum to the next (bytes)
+                for t in range(g, L, GROUPS):
+                    if d < n_dim:
+                        o = offset4(s_part, 0, b, t, d)
+                        s1 = zero
+                        s2 = zero
+                        for p in range(n_sblocks):
+                            s1 += load_cg(s_part, o + wp.int64(2 * p) * part)
+                            s2 += load_cg(s_part, o + wp.int64(2 * p + 1) * part)
+                        raw = load_at(delta, offset3(delta, b, t, d)) + bias
+                        uv = load_at(u, offset3(u, b, t, d))
+                        gv = load_at(dy, offset3(dy, b, t, d))
+                        if has_z != 0:
+                            gv = gv * silu(load_at(z, offset3(z, b, t, d)))
+                        store_at(du, offset3(du, b, t, d), step_size(raw, use_softplus) * s1 + skip * gv)
+                        ddv = (uv * s1 + s2) * softplus_slope(raw, use_softplus)
+                        store_at(ddelta, offset3(ddelta, b, t, d), ddv)
+                        dD_acc += gv * uv
+                        dbias_acc += ddv
+        if finishes != 0 and d < n_dim:
+            if D.shape[0] > 0:
+                wp.atomic_add(dD, d, dD_acc)
+            if delta_bias.shape[0] > 0:
+                wp.atomic_add(dbias, d, dbias_acc)
 
     for scalar in (wp.float32, wp.float64):
         a1, a2, a3, a4 = wp.array(dtype=scalar), wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
@@ -541,30 +575,6 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
              "dA_part": a3, "dB_part": a4, "dC_part": a4},
         )
     return kernel
-
-
-@wp.kernel
-def sum_state_blocks(
-    s_part: wp.array4d(dtype=Any),  # (2 * state_blocks, B, L, D): sum_n dh B, sum_n A dh exp(dt A) h[t-1]
-    u: wp.array3d(dtype=Any),  # (B, L, D)
-    delta: wp.array3d(dtype=Any),  # (B, L, D) raw step
-    delta_bias: wp.array(dtype=Any),  # (D,) or empty (loads as 0)
-    use_softplus: int,
-    du: wp.array3d(dtype=Any),  # (B, L, D) out: dt * sum_n dh B (the skip term is added later)
-    ddt: wp.array3d(dtype=Any),  # (B, L, D) out: dL/d dt (before the softplus)
-):
-    """Add the state blocks' partial sums up (fixed order), for :data:`~.scan_backward.lane_backward_finish`."""
-    b, t, d = wp.tid()
-    s1 = u.dtype(0.0)
-    s2 = u.dtype(0.0)
-    for p in range(s_part.shape[0] // 2):
-        s1 += s_part[2 * p, b, t, d]
-        s2 += s_part[2 * p + 1, b, t, d]
-    raw = delta[b, t, d]
-    if delta_bias.shape[0] > 0:
-        raw += delta_bias[d]
-    du[b, t, d] = step_size(raw, use_softplus) * s1
-    ddt[b, t, d] = u[b, t, d] * s1 + s2
 
 
 @wp.kernel
@@ -597,8 +607,6 @@ def _declare_overloads() -> None:
     """Both float overloads of the summing kernels up front (each :func:`tiled_backward` declares its own)."""
     for scalar in (wp.float32, wp.float64):
         a2, a3, a4 = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar), wp.array4d(dtype=scalar)
-        wp.overload(sum_state_blocks, {"s_part": a4, "u": a3, "delta": a3, "delta_bias": wp.array(dtype=scalar), "du": a3,
-                                       "ddt": a3})
         wp.overload(sum_channel_tiles, {"part": a4, "out": a3})
         wp.overload(sum_batch, {"part": a3, "out": a2})
 

@@ -353,6 +353,23 @@ def test_cuda_matches_reference(dtype, shape):
     _check_cuda_against_reference(shape, dtype, 21, runs)
 
 
+@pytest.mark.cuda
+def test_cuda_tiled_sums_over_state_blocks_are_deterministic():
+    # 8 state blocks a (b, 32 channels): the last block to finish adds the others' partial sums (an atomic ticket);
+    # in a fixed order, so two runs agree bit for bit (dD / ddelta_bias are atomic sums over the batch: close only),
+    # and a block reading sums not yet visible would show up as a mismatch here or against the reference
+    tensors, kwargs, flags = make_inputs(8, 256, 256, 80, dtype=torch.float32, device="cuda", opts=OPTION_SETS["all"],
+                                         seed=5)
+    first = run_with_grads(selective_scan, tensors, kwargs, flags)
+    for _ in range(3):
+        again = run_with_grads(selective_scan, tensors, kwargs, flags)
+        for a, b in zip(first[0], again[0]):
+            assert torch.equal(a, b)
+        for name in ("u", "delta", "A", "B", "C", "z"):
+            assert torch.equal(first[1][name], again[1][name]), name
+    _check_cuda_against_reference((8, 256, 256, 80), torch.float32, 5, [("auto", {})])
+
+
 def test_bad_impl_raises():
     t = _good()
     with pytest.raises(ValueError, match="^forward_impl"):
@@ -368,7 +385,7 @@ def test_bad_impl_raises():
 
 
 def test_tiled_shared_memory_sizes_match_kernel_sources():
-    """The launcher's shared-memory sizes are the sums of the kernels' own ``wp.tile_zeros`` buffers."""
+    """The launcher's shared-memory sizes are the sums of the kernels' own shared buffers of their float type."""
     import inspect
     import re
 
@@ -376,7 +393,7 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
     from egoflow_warp.kernels.scan import tiled_shared_bytes
 
     def elements(kernel, module):
-        shapes = re.findall(r"wp\.tile_zeros\(shape=\(([\w, ]+)\)", inspect.getsource(kernel.func))
+        shapes = re.findall(r"wp\.tile_(?:zeros|empty)\(shape=\(([\w, ]+)\), dtype=u\.dtype", inspect.getsource(kernel.func))
         assert shapes, "no shared buffers found: the pattern no longer matches the kernel source"
         # each shape is "(N,)" or "(M, N, ...)" of named constants: the kernel's own (a factory's closure), of its
         # module or of scan_gpu
@@ -400,10 +417,10 @@ def test_tiled_shared_memory_sizes_match_kernel_sources():
 def test_tiled_backward_falls_back_where_its_shared_memory_does_not_fit():
     from egoflow_warp.kernels.scan import backward_history, choose_backward_impl, tiled_fits, tiled_shared_bytes
 
-    # 8 warps: 106 / 74 / 58 KB in float32 for 16 / 8 / 4 steps of history, twice that in float64; the default
+    # 8 warps: 110 / 78 / 62 KB in float32 for 16 / 8 / 4 steps of history, twice that in float64; the default
     # is the least any backward needs (8 warps, 4 steps)
-    assert [tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)] == [108544, 75776, 59392]
-    assert tiled_shared_bytes(4) == (17408, 59392) and tiled_shared_bytes(8) == (34816, 118784)
+    assert [tiled_shared_bytes(4, 8, h)[1] for h in (16, 8, 4)] == [112640, 79872, 63488]
+    assert tiled_shared_bytes(4) == (17408, 63488) and tiled_shared_bytes(8) == (34816, 126976)
     # opt-in shared memory per block: H100 227 KB, A100 163 KB, sm_86/89 99 KB, sm_75 64 KB
     assert [backward_history(232448, 4, 8), backward_history(232448, 8, 8), backward_history(232448, 8, 4)] == [16, 16, 16]
     assert [backward_history(166912, 4, 8), backward_history(166912, 8, 8)] == [16, 8]
