@@ -9,11 +9,13 @@ stages, in two phases: first the raw ``delta``, ``u``, ``dy`` and ``z`` of the w
 loading its slots along ``u``'s contiguous axis (:func:`staging_slots`: 32 lanes on the channels of
 a step for time-major sequences, 16 lanes on the steps of a channel for ``(batch, dim, L)`` ones,
 so both read whole sectors and nothing is copied), every load predicated and independent (one
-memory latency a window), into the history's free slots, swizzled (:func:`raw_slot`) so that
-neither layout's stores conflict in a bank; then (after a barrier when staged along time) each
-warp computes ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``) for the rows it
-finishes, into ``[step, channel]`` buffers; the ``B``/``C`` rows go to ``[step, state row]``
-buffers (a thread's 4 states at a step are one 128-bit read); then one block barrier.  Shared
+memory latency a window) into registers (in blocks of 8 warps during the previous window's finish,
+so that the latency passes there), then into the history's free slots, swizzled (:func:`raw_slot`)
+so that neither layout's stores conflict in a bank; then (after a barrier when staged along time)
+each warp computes ``dt``, ``dt * u`` and ``g = dy * silu(z)`` (and writes ``dz``; ``u`` and the
+softplus slope kept for the finish) for the rows it finishes, into ``[step, channel]`` buffers; the
+``B``/``C`` rows go to ``[step, state row]`` buffers (a thread's 4 states at a step are one 128-bit
+read); then one block barrier.  Shared
 memory is written with :func:`~.scan_gpu.shared_put` (Warp's ``tile[i] = v`` adds a block barrier
 after every store: ~44 a window in the first version of this kernel); the kernel's own barriers
 (two a window, three when staged along time) are all it needs.
@@ -277,6 +279,11 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
     SEGMENTS = wp.constant(int(WINDOW) // history)
     HISTORY_STATES = wp.constant(history * threads * int(STATES))
     SLOTS = wp.constant(int(WINDOW) // groups)  # staging slots of a thread per sequence and window
+    # only blocks of 8 warps (N > 16) can be one of several state blocks (N > 32): the finishing tail is theirs alone,
+    # and so is the prefetch a window ahead (measured on an H200: 5% faster at the paper's shape, 7% slower with 4
+    # warps, whose 24 prefetched values spill; see the README)
+    SPLIT = wp.constant(int(groups == 8))
+    PREFETCH = wp.constant(int(groups == 8))
 
     @wp.kernel(name=f"tiled_backward_{groups}w{history}h", module="unique", enable_backward=False,
                module_options={"fast_math": True}, cuda_max_registers=128)
@@ -363,21 +370,21 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
         js_u = offset3(u, 0, ji, jc)
         js_y = offset3(dy, 0, ji, jc)
         js_z = offset3(z, 0, ji, jc)
-        # what a window reads from global memory, loaded one window ahead: the raw delta, u, dy and z of this
-        # thread's staging slots, its two B and two C elements, the checkpoint of its states
+        # what a window reads from global memory (raw delta, u, dy, z of the thread's staging slots, its two B and
+        # two C elements, its states' checkpoint), loaded into registers the iteration before it is staged
         pre_d = wp.vector(dtype=u.dtype, length=SLOTS)
         pre_u = wp.vector(dtype=u.dtype, length=SLOTS)
         pre_y = wp.vector(dtype=u.dtype, length=SLOTS)
         pre_z = wp.vector(dtype=u.dtype, length=SLOTS)
-        pre_bc = wp.vector(dtype=u.dtype, length=4)  # B at steps ib and ib + 8, then C
+        pre_bc = wp.vector(dtype=u.dtype, length=4)
         pre_h = wp.vector(dtype=u.dtype, length=STATES)
         dD_acc = zero
         dbias_acc = zero
         n_win = (L + WINDOW - 1) // WINDOW
-        # software pipelined: iteration wi computes window n_win - wi (none in the first iteration) after issuing the
-        # loads of window n_win - 1 - wi (none in the last), so that a window's memory latency passes during the
-        # previous window's finish instead of stalling its staging (18% of the stall samples before, Nsight on an
-        # H200 at the paper's shape)
+        # iteration wi computes window w = n_win - wi (none in the first iteration).  With PREFETCH the loads of window
+        # w - 1 are issued right after w's reverse steps, so that their memory latency passes during w's finish
+        # instead of stalling w - 1's staging (long-scoreboard stalls were 18% of the samples before, Nsight on an
+        # H200 at the paper's shape); else each window's loads come just before its staging
         for wi in range(n_win + 1):
             w = n_win - wi
             t0 = w * WINDOW
@@ -480,86 +487,105 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                                     store_at(dB_part, oB + offset4(dB_part, 0, 0, 0, t), mine)
                                 if storeC:
                                     store_at(dC_part, oC + offset4(dC_part, 0, 0, 0, t), mine)
-            if wi < n_win:  # the loads of window w - 1, into registers
-                tn = t0 - WINDOW
-                o_d = offset3(delta, b, tn + i0, d0 + ch0)
-                o_u = offset3(u, b, tn + i0, d0 + ch0)
-                o_y = offset3(dy, b, tn + i0, d0 + ch0)
-                o_z = offset3(z, b, tn + i0, d0 + ch0)
-                # every load independent and predicated, not branched around, so all are issued at once
-                for j in range(SLOTS):
-                    valid = tn + i0 + j * ji < L and d0 + ch0 + j * jc < n_dim
-                    pre_d[j] = load_if(valid, delta, o_d + wp.int64(j) * js_d)
-                    pre_u[j] = load_if(valid, u, o_u + wp.int64(j) * js_u)
-                    pre_y[j] = load_if(valid, dy, o_y + wp.int64(j) * js_y)
-                    pre_z[j] = load_if(valid and has_z != 0, z, o_z + wp.int64(j) * js_z)
-                ob = offset3(Bm, b, nbc, tn + ib)
-                oc = offset3(Cm, b, nbc, tn + ib)
-                pre_bc[0] = load_if(nb < N and tn + ib < L, Bm, ob)
-                pre_bc[1] = load_if(nb < N and tn + ib + 8 < L, Bm, ob + offset3(Bm, 0, 0, 8))
-                pre_bc[2] = load_if(nb < N and tn + ib < L, Cm, oc)
-                pre_bc[3] = load_if(nb < N and tn + ib + 8 < L, Cm, oc + offset3(Cm, 0, 0, 8))
-                ock = offset4(h_ckpt, b, w - 1, n0, dc)
-                for k in range(STATES):
-                    pre_h[k] = load_if(n0 + k < N, h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
-            if wi == 0:
-                continue
-            block_sync()
-            # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
-            for j in range(WINDOW):
-                i = staged_row(j, g, GROUPS, WINDOW)
-                if i >= 0 and t0 + i < L and d < n_dim:
-                    # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
-                    # the negative-index wrap Warp emits on every tile read)
-                    row = (i & (WINDOW - 1)) * CHANNELS + c
-                    s1 = sum_over_warps(red1, row, GROUPS, WINDOW_CHANNELS, zero)
-                    s2 = sum_over_warps(red2, row, GROUPS, WINDOW_CHANNELS, zero) * u.dtype(LN2)
-                    if direct != 0:
-                        # (this warp computed the row's dt and g; no thread rewrites them before the next window's
-                        # second barrier, or, staged along time, its first)
-                        gv = sg[row]
-                        dtv = sdt[row]
-                        uv = suv[row]
-                        store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
-                        ddv = (uv * s1 + s2) * sslope[row]
-                        store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
-                        dD_acc += gv * uv
-                        dbias_acc += ddv
-                    else:
-                        store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
-                        store_at(s_part, offset4(s_part, 2 * sblock + 1, b, t0 + i, d), s2)
+            # the loads of window w - 1 (into registers, for its staging) and the finish of window w, in the order
+            # PREFETCH picks (the loop unrolls, each pass keeping one of the two): loads first, in flight during the
+            # finish and the next staging's barriers, or finish first, the loads just before they are staged
+            for order in range(2):
+                if order == 1 - PREFETCH and wi < n_win:
+                    tn = t0 - WINDOW
+                    o_d = offset3(delta, b, tn + i0, d0 + ch0)
+                    o_u = offset3(u, b, tn + i0, d0 + ch0)
+                    o_y = offset3(dy, b, tn + i0, d0 + ch0)
+                    o_z = offset3(z, b, tn + i0, d0 + ch0)
+                    # every load independent and predicated, not branched around, so all are issued at once
+                    for j in range(SLOTS):
+                        valid = tn + i0 + j * ji < L and d0 + ch0 + j * jc < n_dim
+                        pre_d[j] = load_if(valid, delta, o_d + wp.int64(j) * js_d)
+                        pre_u[j] = load_if(valid, u, o_u + wp.int64(j) * js_u)
+                        pre_y[j] = load_if(valid, dy, o_y + wp.int64(j) * js_y)
+                        pre_z[j] = load_if(valid and has_z != 0, z, o_z + wp.int64(j) * js_z)
+                    ob = offset3(Bm, b, nbc, tn + ib)
+                    oc = offset3(Cm, b, nbc, tn + ib)
+                    pre_bc[0] = load_if(nb < N and tn + ib < L, Bm, ob)  # B at steps ib and ib + 8, then C
+                    pre_bc[1] = load_if(nb < N and tn + ib + 8 < L, Bm, ob + offset3(Bm, 0, 0, 8))
+                    pre_bc[2] = load_if(nb < N and tn + ib < L, Cm, oc)
+                    pre_bc[3] = load_if(nb < N and tn + ib + 8 < L, Cm, oc + offset3(Cm, 0, 0, 8))
+                    ock = offset4(h_ckpt, b, w - 1, n0, dc)
+                    for k in range(STATES):
+                        pre_h[k] = load_if(n0 + k < N, h_ckpt, ock + offset4(h_ckpt, 0, 0, k, 0))
+                if order == PREFETCH and wi > 0:
+                    block_sync()
+                    # the rows this warp staged: sums over the warps, then du, ddelta (or the partial sums)
+                    for j in range(WINDOW):
+                        i = staged_row(j, g, GROUPS, WINDOW)
+                        if i >= 0 and t0 + i < L and d < n_dim:
+                            # (i & 15 == i here: the mask shows the compiler the shared indices are >= 0, which drops
+                            # the negative-index wrap Warp emits on every tile read)
+                            row = (i & (WINDOW - 1)) * CHANNELS + c
+                            s1 = sum_over_warps(red1, row, GROUPS, WINDOW_CHANNELS, zero)
+                            s2 = sum_over_warps(red2, row, GROUPS, WINDOW_CHANNELS, zero) * u.dtype(LN2)
+                            if direct != 0:
+                                # (this warp computed the row's dt and g; no thread rewrites them before the next window's
+                                # second barrier, or, staged along time, its first)
+                                gv = sg[row]
+                                dtv = sdt[row]
+                                uv = suv[row]
+                                store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
+                                ddv = (uv * s1 + s2) * sslope[row]
+                                store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
+                                dD_acc += gv * uv
+                                dbias_acc += ddv
+                            else:
+                                store_at(s_part, offset4(s_part, 2 * sblock, b, t0 + i, d), s1)
+                                store_at(s_part, offset4(s_part, 2 * sblock + 1, b, t0 + i, d), s2)
         if d < n_dim:
             for k in range(STATES):
                 if n0 + k < N:
                     dA_part[b, n0 + k, d] = dA_acc[k]
         finishes = direct
-        if direct == 0:
+        if SPLIT != 0 and direct == 0:
             # several state blocks: the last of the (b, dtile)'s blocks to get here adds their partial sums up, in
-            # state-block order (deterministic), and finishes du / ddelta / dD / dbias of the whole sequence (a
-            # kernel of its own and two of the sequential schedule's before; the sums are read while the other
-            # blocks compute, mostly from L2: a (b, dtile)'s state blocks are adjacent in the launch)
+            # state-block order (deterministic), and finishes du / ddelta / dD / dbias of the whole sequence (three
+            # kernels before; the sums are read while the other blocks compute, mostly from L2: a (b, dtile)'s state
+            # blocks are adjacent in the launch)
             n_sblocks = s_part.shape[0] // 2
             if last_to_arrive(arrivals, b, dtile, lane, ticket, n_sblocks):
                 finishes = 1
                 part = offset4(s_part, 1, 0, 0, 0)  # from one partial sum to the next (bytes)
-                for t in range(g, L, GROUPS):
+                for t in range(g, L, 2 * GROUPS):
+                    # two rows a pass, t and t + GROUPS, every load of both issued before any store (the compiler
+                    # cannot move a load above a store to another array); addresses clamped to valid elements
+                    t2 = wp.min(t + GROUPS, L - 1)
+                    o1 = offset4(s_part, 0, b, t, dc)
+                    o2 = offset4(s_part, 0, b, t2, dc)
+                    s = wp.vector(dtype=u.dtype, length=4)  # s1, s2 of row t, then of row t + GROUPS
+                    for p in range(n_sblocks):
+                        op = wp.int64(2 * p) * part
+                        s[0] += load_cg(s_part, o1 + op)
+                        s[1] += load_cg(s_part, o1 + op + part)
+                        s[2] += load_cg(s_part, o2 + op)
+                        s[3] += load_cg(s_part, o2 + op + part)
+                    raw1 = load_at(delta, offset3(delta, b, t, dc)) + bias
+                    raw2 = load_at(delta, offset3(delta, b, t2, dc)) + bias
+                    u1 = load_at(u, offset3(u, b, t, dc))
+                    u2 = load_at(u, offset3(u, b, t2, dc))
+                    g1 = load_at(dy, offset3(dy, b, t, dc))
+                    g2 = load_at(dy, offset3(dy, b, t2, dc))
+                    if has_z != 0:
+                        g1 = g1 * silu(load_at(z, offset3(z, b, t, dc)))
+                        g2 = g2 * silu(load_at(z, offset3(z, b, t2, dc)))
                     if d < n_dim:
-                        o = offset4(s_part, 0, b, t, d)
-                        s1 = zero
-                        s2 = zero
-                        for p in range(n_sblocks):
-                            s1 += load_cg(s_part, o + wp.int64(2 * p) * part)
-                            s2 += load_cg(s_part, o + wp.int64(2 * p + 1) * part)
-                        raw = load_at(delta, offset3(delta, b, t, d)) + bias
-                        uv = load_at(u, offset3(u, b, t, d))
-                        gv = load_at(dy, offset3(dy, b, t, d))
-                        if has_z != 0:
-                            gv = gv * silu(load_at(z, offset3(z, b, t, d)))
-                        store_at(du, offset3(du, b, t, d), step_size(raw, use_softplus) * s1 + skip * gv)
-                        ddv = (uv * s1 + s2) * softplus_slope(raw, use_softplus)
-                        store_at(ddelta, offset3(ddelta, b, t, d), ddv)
-                        dD_acc += gv * uv
-                        dbias_acc += ddv
+                        store_at(du, offset3(du, b, t, d), step_size(raw1, use_softplus) * s[0] + skip * g1)
+                        dd1 = (u1 * s[0] + s[1]) * softplus_slope(raw1, use_softplus)
+                        store_at(ddelta, offset3(ddelta, b, t, d), dd1)
+                        dD_acc += g1 * u1
+                        dbias_acc += dd1
+                        if t + GROUPS < L:
+                            store_at(du, offset3(du, b, t2, d), step_size(raw2, use_softplus) * s[2] + skip * g2)
+                            dd2 = (u2 * s[2] + s[3]) * softplus_slope(raw2, use_softplus)
+                            store_at(ddelta, offset3(ddelta, b, t2, d), dd2)
+                            dD_acc += g2 * u2
+                            dbias_acc += dd2
         if finishes != 0 and d < n_dim:
             if D.shape[0] > 0:
                 wp.atomic_add(dD, d, dD_acc)
