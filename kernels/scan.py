@@ -503,6 +503,9 @@ def selective_scan_backward(
     s_part = (_empty_like_dims(4, dtype, device) if direct
               else wp.empty((2 * plan.state_blocks, batch, length, dim), dtype=dtype, device=device))
     arrivals = _arrivals(plan, batch, device)
+    # the kernel's finish of several state blocks is compiled into 8-warp blocks only (tiled_backward's SPLIT): more
+    # states than one block holds always fill 8 warps
+    assert direct or plan.groups == MAX_GROUPS, plan
     dA_part = wp.empty((batch, n_state, dim), dtype=dtype, device=device)
     dB_part = wp.empty((plan.d_tiles, batch, n_state, length), dtype=dtype, device=device)
     dC_part = wp.empty((plan.d_tiles, batch, n_state, length), dtype=dtype, device=device)
