@@ -239,6 +239,18 @@ def silu(z: Any):
 
 
 @wp.func
+def finish_step(du: Any, ddelta: Any, b: int, t: int, d: int, dt: Any, slope: Any, uv: Any, gv: Any, s1: Any, s2: Any,
+                skip: Any):
+    """Store ``du = dt s1 + D g`` and ``ddelta = (u s1 + s2) softplus'(raw)`` of element ``(b, t, d)``, from the sums
+    over its states ``s1 = sum_n dh B`` and ``s2 = sum_n A dh exp(dt A) h[t-1]``; returns ``ddelta`` (its ``dbias``
+    term).  The one finish of both the direct window finish and the last state block's."""
+    store_at(du, offset3(du, b, t, d), dt * s1 + skip * gv)
+    ddv = (uv * s1 + s2) * slope
+    store_at(ddelta, offset3(ddelta, b, t, d), ddv)
+    return ddv
+
+
+@wp.func
 def raw_slot(i: int, ch: int):
     """Where element ``(step i, channel ch)`` of a window's raw staging lies in its ``[step, channel]`` buffer,
     the channel XOR-swizzled by ``2 i``: a warp storing along time (16 steps of 2 channels, an even and an odd)
@@ -530,9 +542,7 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                                 gv = sg[row]
                                 dtv = sdt[row]
                                 uv = suv[row]
-                                store_at(du, offset3(du, b, t0 + i, d), dtv * s1 + skip * gv)
-                                ddv = (uv * s1 + s2) * sslope[row]
-                                store_at(ddelta, offset3(ddelta, b, t0 + i, d), ddv)
+                                ddv = finish_step(du, ddelta, b, t0 + i, d, dtv, sslope[row], uv, gv, s1, s2, skip)
                                 dD_acc += gv * uv
                                 dbias_acc += ddv
                             else:
@@ -575,17 +585,13 @@ def tiled_backward(groups: int, history: int) -> wp.Kernel:
                         g1 = g1 * silu(load_at(z, offset3(z, b, t, dc)))
                         g2 = g2 * silu(load_at(z, offset3(z, b, t2, dc)))
                     if d < n_dim:
-                        store_at(du, offset3(du, b, t, d), step_size(raw1, use_softplus) * s[0] + skip * g1)
-                        dd1 = (u1 * s[0] + s[1]) * softplus_slope(raw1, use_softplus)
-                        store_at(ddelta, offset3(ddelta, b, t, d), dd1)
                         dD_acc += g1 * u1
-                        dbias_acc += dd1
+                        dbias_acc += finish_step(du, ddelta, b, t, d, step_size(raw1, use_softplus),
+                                                 softplus_slope(raw1, use_softplus), u1, g1, s[0], s[1], skip)
                         if t + GROUPS < L:
-                            store_at(du, offset3(du, b, t2, d), step_size(raw2, use_softplus) * s[2] + skip * g2)
-                            dd2 = (u2 * s[2] + s[3]) * softplus_slope(raw2, use_softplus)
-                            store_at(ddelta, offset3(ddelta, b, t2, d), dd2)
                             dD_acc += g2 * u2
-                            dbias_acc += dd2
+                            dbias_acc += finish_step(du, ddelta, b, t2, d, step_size(raw2, use_softplus),
+                                                     softplus_slope(raw2, use_softplus), u2, g2, s[2], s[3], skip)
         if finishes != 0 and d < n_dim:
             if D.shape[0] > 0:
                 wp.atomic_add(dD, d, dD_acc)
